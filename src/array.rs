@@ -85,7 +85,7 @@ impl Matrix {
         out.flush().map_err(io_error)
     }
 
-    /// Reads a two-dimensional C-order `.npy` file of float32 or float64.
+    /// Reads a two-dimensional `.npy` file of float32 or float64 (C or Fortran order).
     pub fn read_npy(path: &Path) -> Result<Matrix, FileError> {
         let bytes = std::fs::read(path).map_err(|e| FileError::io(path, e))?;
         let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| FileError::io(path, e))?;
@@ -93,9 +93,7 @@ impl Matrix {
         let [rows, cols] = shape[..] else {
             return Err(FileError::invalid(path, format!("expected a 2-D array, found shape {shape:?}")));
         };
-        if npy.order() != npyz::Order::C {
-            return Err(FileError::invalid(path, "expected a C-order array"));
-        }
+        let fortran_order = npy.order() == npyz::Order::Fortran;
         let dtype = npy.dtype();
         let data = if dtype == <f32 as AutoSerialize>::default_dtype() {
             npy.into_vec::<f32>()
@@ -106,7 +104,12 @@ impl Matrix {
             return Err(FileError::invalid(path, format!("expected float32 or float64 data, found dtype {descr}")));
         }
         .map_err(|e| FileError::io(path, e))?;
-        Ok(Matrix::from_vec(rows as usize, cols as usize, data))
+        let (rows, cols) = (rows as usize, cols as usize);
+        if fortran_order {
+            let row_major = (0..rows * cols).map(|i| data[(i % cols) * rows + i / cols]).collect();
+            return Ok(Matrix::from_vec(rows, cols, row_major));
+        }
+        Ok(Matrix::from_vec(rows, cols, data))
     }
 }
 
@@ -121,6 +124,24 @@ mod tests {
         let m = Matrix::from_vec(2, 3, vec![1.0, -2.5, 3.25, 0.0, 1e-7, f32::MAX]);
         m.write_npy(&path).unwrap();
         assert_eq!(Matrix::read_npy(&path).unwrap(), m);
+    }
+
+    #[test]
+    fn fortran_order_files_read_row_major() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("f.npy");
+        let mut file = std::fs::File::create(&path).unwrap();
+        let mut writer = npyz::WriteOptions::<f32>::new()
+            .default_dtype()
+            .order(npyz::Order::Fortran)
+            .shape(&[2, 3])
+            .writer(&mut file)
+            .begin_nd()
+            .unwrap();
+        // Column by column: the matrix [[1, 2, 3], [4, 5, 6]].
+        writer.extend([1.0, 4.0, 2.0, 5.0, 3.0, 6.0]).unwrap();
+        writer.finish().unwrap();
+        assert_eq!(Matrix::read_npy(&path).unwrap().as_slice(), &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
     }
 
     #[test]
