@@ -1,1 +1,169 @@
-//! placeholder
+//! The `recell` command line: flags (clap, each also readable from an
+//! environment variable) and the commands behind them. Errors are turned into
+//! one readable message per failure by `main`.
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::{Parser, Subcommand};
+
+use crate::audio::{MfccConfig, read_wav};
+use crate::dataset::{self, Progress};
+use crate::features::SpeechFeatures;
+use crate::motion::Motion;
+use crate::text::{Vocabulary, WordSpan, read_transcript};
+
+#[derive(Debug, Parser)]
+#[command(name = "recell", version, about = "Real-time speech-driven gesture server (ReCell model, GENEA 2022 skeleton)")]
+pub struct Cli {
+    #[command(subcommand)]
+    pub command: Command,
+}
+
+#[derive(Debug, Subcommand)]
+pub enum Command {
+    /// Compute the model's speech features of one recording and write them as
+    /// a float32 .npy of shape (frames, 26 MFCC + text columns), one frame per
+    /// 1/30 s of audio.
+    Features {
+        /// The recording: a WAV file (8/16/24/32-bit integer or 32-bit float
+        /// PCM, any rate, any channel count; channels are mixed down).
+        audio: PathBuf,
+        /// Word timings: a GENEA transcript (.tsv: start, end, text per line)
+        /// or a Praat TextGrid with a "word" tier. Without it the text columns
+        /// are all zero (no transcript).
+        #[arg(long, env = "RECELL_WORDS")]
+        words: Option<PathBuf>,
+        /// The symbol vocabulary (JSON, as `recell dataset` writes it to
+        /// vocab.json). Default: space, apostrophe, hyphen, digits and a-z.
+        #[arg(long, env = "RECELL_VOCAB")]
+        vocab: Option<PathBuf>,
+        /// Where to write the .npy file.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Convert a GENEA-2022-layout folder (trn/ and val/, each with wav/, tsv/,
+    /// bvh/) into training arrays: for every clip <split>/<name>.speech.npy
+    /// and <split>/<name>.pose.npy (frame-aligned), plus vocab.json (built on
+    /// trn/) and manifest.json (skeleton, channel names, clip lengths).
+    Dataset {
+        /// The GENEA folder.
+        genea_dir: PathBuf,
+        /// The output folder (created if needed).
+        #[arg(short, long)]
+        output: PathBuf,
+        /// Print only warnings and the summary, not a line per clip.
+        #[arg(short, long)]
+        quiet: bool,
+    },
+    /// Describe a BVH file: joints, channels, frames, frame rate, duration.
+    BvhInfo {
+        /// The BVH file.
+        file: PathBuf,
+    },
+}
+
+pub fn run(cli: Cli) -> anyhow::Result<()> {
+    match cli.command {
+        Command::Features { audio, words, vocab, output } => features(&audio, words.as_deref(), vocab.as_deref(), &output),
+        Command::Dataset { genea_dir, output, quiet } => convert_dataset(&genea_dir, &output, quiet),
+        Command::BvhInfo { file } => bvh_info(&file),
+    }
+}
+
+fn features(audio: &Path, words: Option<&Path>, vocab: Option<&Path>, output: &Path) -> anyhow::Result<()> {
+    let vocabulary = match vocab {
+        Some(path) => Vocabulary::load(path)?,
+        None => Vocabulary::default_english(),
+    };
+    let words_file = words;
+    let words: Vec<WordSpan> = match words {
+        Some(path) => read_transcript(path)?,
+        None => Vec::new(),
+    };
+    let pcm = read_wav(audio)?;
+    let features = SpeechFeatures::new(MfccConfig::default(), vocabulary)?;
+    let matrix = features
+        .compute(&pcm, &words)
+        .with_context(|| format!("{} with {}", audio.display(), words_file.map_or("no words".into(), |p| p.display().to_string())))?;
+    matrix.write_npy(output)?;
+    eprintln!(
+        "{}: {:.2} s at {} Hz -> {} frames x {} features ({} MFCC + {} text) in {}",
+        audio.display(),
+        pcm.duration_seconds(),
+        pcm.sample_rate,
+        matrix.rows(),
+        matrix.cols(),
+        features.mfcc_config().n_mfcc,
+        features.vocabulary().one_hot_width(),
+        output.display()
+    );
+    Ok(())
+}
+
+fn convert_dataset(root: &Path, output: &Path, quiet: bool) -> anyhow::Result<()> {
+    let started = std::time::Instant::now();
+    let mut warnings = 0;
+    let manifest = dataset::convert(root, output, MfccConfig::default(), &mut |event| match event {
+        Progress::Clip { done, total, clip } if !quiet => eprintln!(
+            "[{done:>width$}/{total}] {}/{}: {:.1} s, {} frames",
+            clip.split,
+            clip.name,
+            clip.audio_seconds,
+            clip.frames,
+            width = total.to_string().len()
+        ),
+        Progress::Clip { .. } => {}
+        Progress::Warning(message) => {
+            warnings += 1;
+            eprintln!("warning: {message}");
+        }
+    })?;
+    let seconds: f64 = manifest.clips.iter().map(|c| c.audio_seconds).sum();
+    eprintln!(
+        "{} clips ({:.1} min of audio) -> {} in {:.1} s; {} warnings; vocabulary of {} symbols",
+        manifest.clips.len(),
+        seconds / 60.0,
+        output.join("manifest.json").display(),
+        started.elapsed().as_secs_f64(),
+        warnings,
+        manifest.speech_columns.text + 1
+    );
+    Ok(())
+}
+
+fn bvh_info(file: &Path) -> anyhow::Result<()> {
+    let motion = Motion::read(file)?;
+    print_stdout(&describe_motion(file, &motion))
+}
+
+fn describe_motion(file: &Path, motion: &Motion) -> String {
+    use std::fmt::Write as _;
+    let skeleton = &motion.skeleton;
+    let end_sites = skeleton.joints().iter().filter(|j| j.end_site.is_some()).count();
+    let mut text = String::new();
+    let _ = writeln!(text, "file: {}", file.display());
+    let _ = writeln!(text, "joints: {} ({} with an End Site)", skeleton.joints().len(), end_sites);
+    let _ = writeln!(text, "channels: {}", skeleton.channel_count());
+    let _ = writeln!(text, "frames: {}", motion.frame_count());
+    let _ = writeln!(text, "frame time: {} s ({:.3} fps)", motion.frame_time, motion.fps());
+    let _ = writeln!(text, "duration: {:.3} s", motion.duration_seconds());
+    let _ = writeln!(text, "hierarchy (name: channels):");
+    let mut depth = vec![0usize; skeleton.joints().len()];
+    for (index, joint) in skeleton.joints().iter().enumerate() {
+        depth[index] = joint.parent.map_or(0, |p| depth[p] + 1);
+        let channels: Vec<String> = joint.channels.iter().map(|c| c.name()).collect();
+        let _ = writeln!(text, "  {}{}: {}", "  ".repeat(depth[index]), joint.name, channels.join(" "));
+    }
+    text
+}
+
+/// Writes to standard output; a reader that went away (`| head`) is not an error.
+fn print_stdout(text: &str) -> anyhow::Result<()> {
+    use std::io::Write;
+    let mut stdout = std::io::stdout().lock();
+    match stdout.write_all(text.as_bytes()).and_then(|()| stdout.flush()) {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e).context("writing to standard output"),
+        _ => Ok(()),
+    }
+}
