@@ -20,7 +20,11 @@ pub struct Matrix {
 impl Matrix {
     /// Wraps `data`, which must hold `rows * cols` values.
     pub fn from_vec(rows: usize, cols: usize, data: Vec<f32>) -> Self {
-        assert_eq!(data.len(), rows * cols, "matrix data does not match its shape");
+        assert_eq!(
+            data.len(),
+            rows * cols,
+            "matrix data does not match its shape"
+        );
         Self { rows, cols, data }
     }
 
@@ -91,22 +95,31 @@ impl Matrix {
         let npy = npyz::NpyFile::new(&bytes[..]).map_err(|e| FileError::io(path, e))?;
         let shape = npy.shape().to_vec();
         let [rows, cols] = shape[..] else {
-            return Err(FileError::invalid(path, format!("expected a 2-D array, found shape {shape:?}")));
+            return Err(FileError::invalid(
+                path,
+                format!("expected a 2-D array, found shape {shape:?}"),
+            ));
         };
         let fortran_order = npy.order() == npyz::Order::Fortran;
         let dtype = npy.dtype();
         let data = if dtype == <f32 as AutoSerialize>::default_dtype() {
             npy.into_vec::<f32>()
         } else if dtype == <f64 as AutoSerialize>::default_dtype() {
-            npy.into_vec::<f64>().map(|v| v.into_iter().map(|x| x as f32).collect())
+            npy.into_vec::<f64>()
+                .map(|v| v.into_iter().map(|x| x as f32).collect())
         } else {
             let descr = dtype.descr();
-            return Err(FileError::invalid(path, format!("expected float32 or float64 data, found dtype {descr}")));
+            return Err(FileError::invalid(
+                path,
+                format!("expected float32 or float64 data, found dtype {descr}"),
+            ));
         }
         .map_err(|e| FileError::io(path, e))?;
         let (rows, cols) = (rows as usize, cols as usize);
         if fortran_order {
-            let row_major = (0..rows * cols).map(|i| data[(i % cols) * rows + i / cols]).collect();
+            let row_major = (0..rows * cols)
+                .map(|i| data[(i % cols) * rows + i / cols])
+                .collect();
             return Ok(Matrix::from_vec(rows, cols, row_major));
         }
         Ok(Matrix::from_vec(rows, cols, data))
@@ -141,7 +154,10 @@ mod tests {
         // Column by column: the matrix [[1, 2, 3], [4, 5, 6]].
         writer.extend([1.0, 4.0, 2.0, 5.0, 3.0, 6.0]).unwrap();
         writer.finish().unwrap();
-        assert_eq!(Matrix::read_npy(&path).unwrap().as_slice(), &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]);
+        assert_eq!(
+            Matrix::read_npy(&path).unwrap().as_slice(),
+            &[1.0, 2.0, 3.0, 4.0, 5.0, 6.0]
+        );
     }
 
     #[test]
@@ -153,7 +169,9 @@ mod tests {
 
     #[test]
     fn unwritable_path_names_the_file() {
-        let err = Matrix::zeros(1, 1).write_npy(Path::new("/nonexistent-dir/x.npy")).unwrap_err();
+        let err = Matrix::zeros(1, 1)
+            .write_npy(Path::new("/nonexistent-dir/x.npy"))
+            .unwrap_err();
         assert!(err.to_string().contains("/nonexistent-dir/x.npy"), "{err}");
     }
 }

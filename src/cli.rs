@@ -14,7 +14,11 @@ use crate::motion::Motion;
 use crate::text::{Vocabulary, WordSpan, read_transcript};
 
 #[derive(Debug, Parser)]
-#[command(name = "recell", version, about = "Real-time speech-driven gesture server (ReCell model, GENEA 2022 skeleton)")]
+#[command(
+    name = "recell",
+    version,
+    about = "Real-time speech-driven gesture server (ReCell model, GENEA 2022 skeleton)"
+)]
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
@@ -65,13 +69,27 @@ pub enum Command {
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
     match cli.command {
-        Command::Features { audio, words, vocab, output } => features(&audio, words.as_deref(), vocab.as_deref(), &output),
-        Command::Dataset { genea_dir, output, quiet } => convert_dataset(&genea_dir, &output, quiet),
+        Command::Features {
+            audio,
+            words,
+            vocab,
+            output,
+        } => features(&audio, words.as_deref(), vocab.as_deref(), &output),
+        Command::Dataset {
+            genea_dir,
+            output,
+            quiet,
+        } => convert_dataset(&genea_dir, &output, quiet),
         Command::BvhInfo { file } => bvh_info(&file),
     }
 }
 
-fn features(audio: &Path, words: Option<&Path>, vocab: Option<&Path>, output: &Path) -> anyhow::Result<()> {
+fn features(
+    audio: &Path,
+    words: Option<&Path>,
+    vocab: Option<&Path>,
+    output: &Path,
+) -> anyhow::Result<()> {
     let vocabulary = match vocab {
         Some(path) => Vocabulary::load(path)?,
         None => Vocabulary::default_english(),
@@ -83,9 +101,13 @@ fn features(audio: &Path, words: Option<&Path>, vocab: Option<&Path>, output: &P
     };
     let pcm = read_wav(audio)?;
     let features = SpeechFeatures::new(MfccConfig::default(), vocabulary)?;
-    let matrix = features
-        .compute(&pcm, &words)
-        .with_context(|| format!("{} with {}", audio.display(), words_file.map_or("no words".into(), |p| p.display().to_string())))?;
+    let matrix = features.compute(&pcm, &words).with_context(|| {
+        format!(
+            "{} with {}",
+            audio.display(),
+            words_file.map_or("no words".into(), |p| p.display().to_string())
+        )
+    })?;
     matrix.write_npy(output)?;
     eprintln!(
         "{}: {:.2} s at {} Hz -> {} frames x {} features ({} MFCC + {} text) in {}",
@@ -104,21 +126,26 @@ fn features(audio: &Path, words: Option<&Path>, vocab: Option<&Path>, output: &P
 fn convert_dataset(root: &Path, output: &Path, quiet: bool) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     let mut warnings = 0;
-    let manifest = dataset::convert(root, output, MfccConfig::default(), &mut |event| match event {
-        Progress::Clip { done, total, clip } if !quiet => eprintln!(
-            "[{done:>width$}/{total}] {}/{}: {:.1} s, {} frames",
-            clip.split,
-            clip.name,
-            clip.audio_seconds,
-            clip.frames,
-            width = total.to_string().len()
-        ),
-        Progress::Clip { .. } => {}
-        Progress::Warning(message) => {
-            warnings += 1;
-            eprintln!("warning: {message}");
-        }
-    })?;
+    let manifest = dataset::convert(
+        root,
+        output,
+        MfccConfig::default(),
+        &mut |event| match event {
+            Progress::Clip { done, total, clip } if !quiet => eprintln!(
+                "[{done:>width$}/{total}] {}/{}: {:.1} s, {} frames",
+                clip.split,
+                clip.name,
+                clip.audio_seconds,
+                clip.frames,
+                width = total.to_string().len()
+            ),
+            Progress::Clip { .. } => {}
+            Progress::Warning(message) => {
+                warnings += 1;
+                eprintln!("warning: {message}");
+            }
+        },
+    )?;
     let seconds: f64 = manifest.clips.iter().map(|c| c.audio_seconds).sum();
     eprintln!(
         "{} clips ({:.1} min of audio) -> {} in {:.1} s; {} warnings; vocabulary of {} symbols",
@@ -140,20 +167,40 @@ fn bvh_info(file: &Path) -> anyhow::Result<()> {
 fn describe_motion(file: &Path, motion: &Motion) -> String {
     use std::fmt::Write as _;
     let skeleton = &motion.skeleton;
-    let end_sites = skeleton.joints().iter().filter(|j| j.end_site.is_some()).count();
+    let end_sites = skeleton
+        .joints()
+        .iter()
+        .filter(|j| j.end_site.is_some())
+        .count();
     let mut text = String::new();
     let _ = writeln!(text, "file: {}", file.display());
-    let _ = writeln!(text, "joints: {} ({} with an End Site)", skeleton.joints().len(), end_sites);
+    let _ = writeln!(
+        text,
+        "joints: {} ({} with an End Site)",
+        skeleton.joints().len(),
+        end_sites
+    );
     let _ = writeln!(text, "channels: {}", skeleton.channel_count());
     let _ = writeln!(text, "frames: {}", motion.frame_count());
-    let _ = writeln!(text, "frame time: {} s ({:.3} fps)", motion.frame_time, motion.fps());
+    let _ = writeln!(
+        text,
+        "frame time: {} s ({:.3} fps)",
+        motion.frame_time,
+        motion.fps()
+    );
     let _ = writeln!(text, "duration: {:.3} s", motion.duration_seconds());
     let _ = writeln!(text, "hierarchy (name: channels):");
     let mut depth = vec![0usize; skeleton.joints().len()];
     for (index, joint) in skeleton.joints().iter().enumerate() {
         depth[index] = joint.parent.map_or(0, |p| depth[p] + 1);
         let channels: Vec<String> = joint.channels.iter().map(|c| c.name()).collect();
-        let _ = writeln!(text, "  {}{}: {}", "  ".repeat(depth[index]), joint.name, channels.join(" "));
+        let _ = writeln!(
+            text,
+            "  {}{}: {}",
+            "  ".repeat(depth[index]),
+            joint.name,
+            channels.join(" ")
+        );
     }
     text
 }
@@ -162,8 +209,13 @@ fn describe_motion(file: &Path, motion: &Motion) -> String {
 fn print_stdout(text: &str) -> anyhow::Result<()> {
     use std::io::Write;
     let mut stdout = std::io::stdout().lock();
-    match stdout.write_all(text.as_bytes()).and_then(|()| stdout.flush()) {
-        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => Err(e).context("writing to standard output"),
+    match stdout
+        .write_all(text.as_bytes())
+        .and_then(|()| stdout.flush())
+    {
+        Err(e) if e.kind() != std::io::ErrorKind::BrokenPipe => {
+            Err(e).context("writing to standard output")
+        }
         _ => Ok(()),
     }
 }

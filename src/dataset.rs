@@ -45,7 +45,11 @@ pub struct Clip {
 
 /// What a conversion reports as it goes.
 pub enum Progress<'a> {
-    Clip { done: usize, total: usize, clip: &'a ClipEntry },
+    Clip {
+        done: usize,
+        total: usize,
+        clip: &'a ClipEntry,
+    },
     Warning(String),
 }
 
@@ -88,9 +92,13 @@ pub fn find_clips(root: &Path) -> Result<Vec<Clip>, DatasetError> {
     }
     let mut clips = Vec::new();
     let mut problems = Vec::new();
-    let present: Vec<&'static str> = SPLITS.into_iter().filter(|s| root.join(s).is_dir()).collect();
+    let present: Vec<&'static str> = SPLITS
+        .into_iter()
+        .filter(|s| root.join(s).is_dir())
+        .collect();
     if !present.contains(&"trn") {
-        problems.push("there is no trn/ folder (a GENEA 2022 folder holds trn/ and val/)".to_string());
+        problems
+            .push("there is no trn/ folder (a GENEA 2022 folder holds trn/ and val/)".to_string());
     }
     for split in present {
         let folder = root.join(split);
@@ -103,7 +111,10 @@ pub fn find_clips(root: &Path) -> Result<Vec<Clip>, DatasetError> {
             let mut stems = BTreeSet::new();
             for entry in std::fs::read_dir(&dir).map_err(|e| FileError::io(&dir, e))? {
                 let path = entry.map_err(|e| FileError::io(&dir, e))?.path();
-                let matches = path.extension().and_then(|e| e.to_str()).is_some_and(|e| e.eq_ignore_ascii_case(kind));
+                let matches = path
+                    .extension()
+                    .and_then(|e| e.to_str())
+                    .is_some_and(|e| e.eq_ignore_ascii_case(kind));
                 if let (true, Some(stem)) = (matches, path.file_stem().and_then(|s| s.to_str())) {
                     stems.insert(stem.to_string());
                 }
@@ -111,7 +122,12 @@ pub fn find_clips(root: &Path) -> Result<Vec<Clip>, DatasetError> {
             Ok(stems)
         };
         let (wavs, tsvs, bvhs) = (listing("wav")?, listing("tsv")?, listing("bvh")?);
-        for name in wavs.union(&tsvs).cloned().collect::<BTreeSet<_>>().union(&bvhs) {
+        for name in wavs
+            .union(&tsvs)
+            .cloned()
+            .collect::<BTreeSet<_>>()
+            .union(&bvhs)
+        {
             let missing: Vec<String> = [("wav", &wavs), ("tsv", &tsvs), ("bvh", &bvhs)]
                 .iter()
                 .filter(|(_, set)| !set.contains(name))
@@ -126,7 +142,10 @@ pub fn find_clips(root: &Path) -> Result<Vec<Clip>, DatasetError> {
                     bvh: folder.join("bvh").join(format!("{name}.bvh")),
                 });
             } else {
-                problems.push(format!("clip '{split}/{name}' is missing {}", missing.join(" and ")));
+                problems.push(format!(
+                    "clip '{split}/{name}' is missing {}",
+                    missing.join(" and ")
+                ));
             }
         }
     }
@@ -143,9 +162,17 @@ pub fn find_clips(root: &Path) -> Result<Vec<Clip>, DatasetError> {
 }
 
 /// Converts the GENEA folder `root` into `out`, reporting progress.
-pub fn convert(root: &Path, out: &Path, mfcc: MfccConfig, progress: &mut dyn FnMut(Progress)) -> Result<Manifest, DatasetError> {
+pub fn convert(
+    root: &Path,
+    out: &Path,
+    mfcc: MfccConfig,
+    progress: &mut dyn FnMut(Progress),
+) -> Result<Manifest, DatasetError> {
     let clips = find_clips(root)?;
-    let transcripts: Vec<Vec<WordSpan>> = clips.iter().map(|c| read_transcript(&c.tsv)).collect::<Result<_, _>>()?;
+    let transcripts: Vec<Vec<WordSpan>> = clips
+        .iter()
+        .map(|c| read_transcript(&c.tsv))
+        .collect::<Result<_, _>>()?;
     let vocabulary = Vocabulary::build(
         clips
             .iter()
@@ -153,7 +180,8 @@ pub fn convert(root: &Path, out: &Path, mfcc: MfccConfig, progress: &mut dyn FnM
             .filter(|(clip, _)| clip.split == "trn")
             .flat_map(|(_, words)| words.iter().map(|w| w.word.as_str())),
     );
-    let features = SpeechFeatures::new(mfcc, vocabulary).map_err(|e| DatasetError::Config(e.to_string()))?;
+    let features =
+        SpeechFeatures::new(mfcc, vocabulary).map_err(|e| DatasetError::Config(e.to_string()))?;
     for split in SPLITS {
         let dir = out.join(split);
         std::fs::create_dir_all(&dir).map_err(|e| FileError::io(&dir, e))?;
@@ -163,7 +191,11 @@ pub fn convert(root: &Path, out: &Path, mfcc: MfccConfig, progress: &mut dyn FnM
     let mut entries = Vec::with_capacity(clips.len());
     for (index, (clip, words)) in clips.iter().zip(&transcripts).enumerate() {
         let entry = convert_clip(clip, words, &features, &mut skeleton, out, progress)?;
-        progress(Progress::Clip { done: index + 1, total: clips.len(), clip: &entry });
+        progress(Progress::Clip {
+            done: index + 1,
+            total: clips.len(),
+            clip: &entry,
+        });
         entries.push(entry);
     }
 
@@ -177,7 +209,8 @@ pub fn convert(root: &Path, out: &Path, mfcc: MfccConfig, progress: &mut dyn FnM
             mfcc: features.mfcc_config().n_mfcc,
             text: features.vocabulary().one_hot_width(),
         },
-        vocabulary: serde_json::from_str(&features.vocabulary().to_json()).expect("vocabulary JSON"),
+        vocabulary: serde_json::from_str(&features.vocabulary().to_json())
+            .expect("vocabulary JSON"),
         skeleton: skeleton.to_json(),
         pose_channels: pose_feature_names(&skeleton),
         clips: entries,
@@ -202,13 +235,18 @@ fn convert_clip(
     let motion = Motion::read(&clip.bvh)?;
     let fps = features.mfcc_config().frames_per_second();
     if (motion.fps() - fps).abs() > 1e-3 * fps {
-        let message = format!("motion is at {:.4} fps (Frame Time {}), features are at {fps} fps", motion.fps(), motion.frame_time);
+        let message = format!(
+            "motion is at {:.4} fps (Frame Time {}), features are at {fps} fps",
+            motion.fps(),
+            motion.frame_time
+        );
         return Err(FileError::invalid(&clip.bvh, message).into());
     }
     match skeleton {
         None => *skeleton = Some(motion.skeleton.clone()),
         Some(first) if !first.same_hierarchy(&motion.skeleton) => {
-            let message = "its hierarchy (joints, parents or channels) differs from the first clip's";
+            let message =
+                "its hierarchy (joints, parents or channels) differs from the first clip's";
             return Err(FileError::invalid(&clip.bvh, message).into());
         }
         Some(_) => {}

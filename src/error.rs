@@ -25,32 +25,32 @@ impl SyntaxError {
 /// A failure to read or write a file, naming the file.
 #[derive(Debug, thiserror::Error)]
 pub enum FileError {
-    #[error("{path}: {source}")]
+    #[error("{path}: {error}")]
     Io {
         path: DisplayPath,
-        source: std::io::Error,
+        error: std::io::Error,
     },
-    #[error("{path}:{}: {}", .source.line, .source.message)]
+    #[error("{path}:{}: {}", .error.line, .error.message)]
     Syntax {
         path: DisplayPath,
-        source: SyntaxError,
+        error: SyntaxError,
     },
     #[error("{path}: {message}")]
     Invalid { path: DisplayPath, message: String },
 }
 
 impl FileError {
-    pub fn io(path: &Path, source: std::io::Error) -> Self {
+    pub fn io(path: &Path, error: std::io::Error) -> Self {
         Self::Io {
             path: path.into(),
-            source,
+            error,
         }
     }
 
-    pub fn syntax(path: &Path, source: SyntaxError) -> Self {
+    pub fn syntax(path: &Path, error: SyntaxError) -> Self {
         Self::Syntax {
             path: path.into(),
-            source,
+            error,
         }
     }
 

@@ -14,7 +14,11 @@ pub enum FeatureError {
     #[error(transparent)]
     Audio(#[from] AudioError),
     #[error("word {index} ({word:?}): {problem}")]
-    Word { index: usize, word: String, problem: String },
+    Word {
+        index: usize,
+        word: String,
+        problem: String,
+    },
 }
 
 /// How speech becomes features: the MFCC plan and the text vocabulary.
@@ -49,11 +53,13 @@ impl SpeechFeatures {
         let mfcc = mfcc_matrix(pcm, self.plan.clone())?;
         let mut track = SymbolTrack::new(self.plan.config().frames_per_second());
         for (index, word) in words.iter().enumerate() {
-            track.add(word, &self.vocabulary).map_err(|problem| FeatureError::Word {
-                index,
-                word: word.word.clone(),
-                problem,
-            })?;
+            track
+                .add(word, &self.vocabulary)
+                .map_err(|problem| FeatureError::Word {
+                    index,
+                    word: word.word.clone(),
+                    problem,
+                })?;
         }
         Ok(mfcc.hstack(&track.one_hot(0..mfcc.rows(), &self.vocabulary)))
     }
@@ -69,7 +75,8 @@ mod tests {
     fn words_light_up_their_frames_after_the_mfcc() {
         let pcm = crate::audio::read_wav(Path::new("tests/data/speech/bobby.wav")).unwrap();
         let words = read_transcript(Path::new("tests/data/speech/bobby_words.TextGrid")).unwrap();
-        let features = SpeechFeatures::new(MfccConfig::default(), Vocabulary::default_english()).unwrap();
+        let features =
+            SpeechFeatures::new(MfccConfig::default(), Vocabulary::default_english()).unwrap();
         let m = features.compute(&pcm, &words).unwrap();
         // 39 characters and UNK get a column each; PAD has none.
         assert_eq!(m.cols(), 26 + 40);
@@ -85,10 +92,21 @@ mod tests {
 
     #[test]
     fn a_bad_word_is_named() {
-        let pcm = Pcm { sample_rate: 24000, samples: vec![0.0; 24000] };
-        let features = SpeechFeatures::new(MfccConfig::default(), Vocabulary::default_english()).unwrap();
-        let words = [WordSpan { word: "late".into(), start: 0.5, end: 0.2 }];
+        let pcm = Pcm {
+            sample_rate: 24000,
+            samples: vec![0.0; 24000],
+        };
+        let features =
+            SpeechFeatures::new(MfccConfig::default(), Vocabulary::default_english()).unwrap();
+        let words = [WordSpan {
+            word: "late".into(),
+            start: 0.5,
+            end: 0.2,
+        }];
         let err = features.compute(&pcm, &words).unwrap_err().to_string();
-        assert!(err.contains("word 0 (\"late\")") && err.contains("before start"), "{err}");
+        assert!(
+            err.contains("word 0 (\"late\")") && err.contains("before start"),
+            "{err}"
+        );
     }
 }

@@ -44,13 +44,20 @@ struct VocabularyJson {
 
 impl Vocabulary {
     fn from_characters(characters: Vec<char>) -> Self {
-        let index = characters.iter().enumerate().map(|(i, &c)| (c, i as u32 + 2)).collect();
+        let index = characters
+            .iter()
+            .enumerate()
+            .map(|(i, &c)| (c, i as u32 + 2))
+            .collect();
         Self { characters, index }
     }
 
     /// Every character of `words` (lower-cased), in code-point order.
     pub fn build<'a>(words: impl IntoIterator<Item = &'a str>) -> Self {
-        let mut characters: Vec<char> = words.into_iter().flat_map(|w| w.to_lowercase().chars().collect::<Vec<_>>()).collect();
+        let mut characters: Vec<char> = words
+            .into_iter()
+            .flat_map(|w| w.to_lowercase().chars().collect::<Vec<_>>())
+            .collect();
         characters.sort_unstable();
         characters.dedup();
         Self::from_characters(characters)
@@ -83,7 +90,10 @@ impl Vocabulary {
 
     /// The symbols of a word, after lower-casing.
     pub fn encode(&self, word: &str) -> Vec<u32> {
-        word.to_lowercase().chars().map(|c| self.symbol(c)).collect()
+        word.to_lowercase()
+            .chars()
+            .map(|c| self.symbol(c))
+            .collect()
     }
 
     pub fn to_json(&self) -> String {
@@ -99,19 +109,27 @@ impl Vocabulary {
     }
 
     pub fn from_json(text: &str) -> Result<Self, SyntaxError> {
-        let file: VocabularyJson = serde_json::from_str(text).map_err(|e| SyntaxError::new(e.line(), e.to_string()))?;
+        let file: VocabularyJson =
+            serde_json::from_str(text).map_err(|e| SyntaxError::new(e.line(), e.to_string()))?;
         let invalid = |message: String| SyntaxError::new(1, message);
         if file.format != VOCAB_FORMAT {
-            return Err(invalid(format!("format is '{}', expected '{VOCAB_FORMAT}'", file.format)));
+            return Err(invalid(format!(
+                "format is '{}', expected '{VOCAB_FORMAT}'",
+                file.format
+            )));
         }
         if file.symbols.len() < 2 || file.symbols[0] != PAD_NAME || file.symbols[1] != UNK_NAME {
-            return Err(invalid(format!("symbols must start with \"{PAD_NAME}\", \"{UNK_NAME}\"")));
+            return Err(invalid(format!(
+                "symbols must start with \"{PAD_NAME}\", \"{UNK_NAME}\""
+            )));
         }
         let mut characters = Vec::with_capacity(file.symbols.len() - 2);
         for (i, symbol) in file.symbols.iter().enumerate().skip(2) {
             let mut chars = symbol.chars();
             let (Some(c), None) = (chars.next(), chars.next()) else {
-                return Err(invalid(format!("symbols[{i}] = {symbol:?} is not a single character")));
+                return Err(invalid(format!(
+                    "symbols[{i}] = {symbol:?} is not a single character"
+                )));
             };
             if characters.contains(&c) {
                 return Err(invalid(format!("symbols[{i}] = {symbol:?} appears twice")));
@@ -146,13 +164,19 @@ impl WordSpan {
     /// Why this span cannot be used, if it cannot.
     pub fn problem(&self) -> Option<String> {
         if !self.start.is_finite() || !self.end.is_finite() {
-            return Some(format!("times must be finite numbers, not start {} and end {}", self.start, self.end));
+            return Some(format!(
+                "times must be finite numbers, not start {} and end {}",
+                self.start, self.end
+            ));
         }
         if self.start < 0.0 {
             return Some(format!("start time {} is negative", self.start));
         }
         if self.end < self.start {
-            return Some(format!("end time {} is before start time {}", self.end, self.start));
+            return Some(format!(
+                "end time {} is before start time {}",
+                self.end, self.start
+            ));
         }
         None
     }
@@ -163,7 +187,11 @@ impl WordSpan {
 fn split_row(text: &str, start: f64, end: f64) -> Vec<WordSpan> {
     let tokens: Vec<&str> = text.split_whitespace().collect();
     if tokens.is_empty() {
-        return vec![WordSpan { word: " ".into(), start, end }];
+        return vec![WordSpan {
+            word: " ".into(),
+            start,
+            end,
+        }];
     }
     let share = (end - start) / tokens.len() as f64;
     tokens
@@ -172,7 +200,11 @@ fn split_row(text: &str, start: f64, end: f64) -> Vec<WordSpan> {
         .map(|(i, token)| WordSpan {
             word: (*token).to_string(),
             start: start + share * i as f64,
-            end: if i + 1 == tokens.len() { end } else { start + share * (i + 1) as f64 },
+            end: if i + 1 == tokens.len() {
+                end
+            } else {
+                start + share * (i + 1) as f64
+            },
         })
         .collect()
 }
@@ -192,11 +224,20 @@ pub fn parse_tsv(text: &str) -> Result<Vec<WordSpan>, SyntaxError> {
                 .parse::<f64>()
                 .ok()
                 .filter(|t| t.is_finite())
-                .ok_or_else(|| SyntaxError::new(line_number, format!("{name} time '{field}' is not a number")))
+                .ok_or_else(|| {
+                    SyntaxError::new(
+                        line_number,
+                        format!("{name} time '{field}' is not a number"),
+                    )
+                })
         };
         let (start, end) = (time("start")?, time("end")?);
         let row_text = fields.next().unwrap_or("");
-        let span = WordSpan { word: row_text.into(), start, end };
+        let span = WordSpan {
+            word: row_text.into(),
+            start,
+            end,
+        };
         if let Some(problem) = span.problem() {
             return Err(SyntaxError::new(line_number, problem));
         }
@@ -229,7 +270,12 @@ fn textgrid_values(text: &str) -> Result<Vec<(usize, TextGridValue)>, SyntaxErro
                             line += usize::from(ch == '\n');
                             s.push(ch);
                         }
-                        None => return Err(SyntaxError::new(start_line, "a text in quotes is never closed")),
+                        None => {
+                            return Err(SyntaxError::new(
+                                start_line,
+                                "a text in quotes is never closed",
+                            ));
+                        }
                     }
                 }
                 values.push((start_line, TextGridValue::Text(s)));
@@ -277,10 +323,12 @@ struct TextGridReader {
 
 impl TextGridReader {
     fn next(&mut self, what: &str) -> Result<(usize, TextGridValue), SyntaxError> {
-        let item = self
-            .values
-            .next()
-            .ok_or_else(|| SyntaxError::new(self.last_line, format!("the file ends where {what} was expected")))?;
+        let item = self.values.next().ok_or_else(|| {
+            SyntaxError::new(
+                self.last_line,
+                format!("the file ends where {what} was expected"),
+            )
+        })?;
         self.last_line = item.0;
         Ok(item)
     }
@@ -288,14 +336,20 @@ impl TextGridReader {
     fn number(&mut self, what: &str) -> Result<f64, SyntaxError> {
         match self.next(what)? {
             (_, TextGridValue::Number(n)) if n.is_finite() => Ok(n),
-            (line, other) => Err(SyntaxError::new(line, format!("expected {what} (a number), found {other:?}"))),
+            (line, other) => Err(SyntaxError::new(
+                line,
+                format!("expected {what} (a number), found {other:?}"),
+            )),
         }
     }
 
     fn text(&mut self, what: &str) -> Result<String, SyntaxError> {
         match self.next(what)? {
             (_, TextGridValue::Text(s)) => Ok(s),
-            (line, other) => Err(SyntaxError::new(line, format!("expected {what} (a text in quotes), found {other:?}"))),
+            (line, other) => Err(SyntaxError::new(
+                line,
+                format!("expected {what} (a text in quotes), found {other:?}"),
+            )),
         }
     }
 
@@ -303,7 +357,10 @@ impl TextGridReader {
         let line = self.last_line;
         let n = self.number(what)?;
         if n < 0.0 || n.fract() != 0.0 {
-            return Err(SyntaxError::new(line, format!("{what} {n} is not a whole number")));
+            return Err(SyntaxError::new(
+                line,
+                format!("{what} {n} is not a whole number"),
+            ));
         }
         Ok(n as usize)
     }
@@ -323,10 +380,16 @@ pub fn parse_textgrid(text: &str) -> Result<Vec<WordSpan>, SyntaxError> {
         last_line: 1,
     };
     if reader.text("the file type")? != "ooTextFile" {
-        return Err(SyntaxError::new(1, "not a Praat text file (expected File type = \"ooTextFile\")"));
+        return Err(SyntaxError::new(
+            1,
+            "not a Praat text file (expected File type = \"ooTextFile\")",
+        ));
     }
     if reader.text("the object class")? != "TextGrid" {
-        return Err(SyntaxError::new(2, "not a TextGrid (expected Object class = \"TextGrid\")"));
+        return Err(SyntaxError::new(
+            2,
+            "not a TextGrid (expected Object class = \"TextGrid\")",
+        ));
     }
     reader.number("xmin")?;
     reader.number("xmax")?;
@@ -356,7 +419,11 @@ fn read_tier(reader: &mut TextGridReader) -> Result<Tier, SyntaxError> {
                 let end = reader.number("xmax")?;
                 let line = reader.last_line;
                 let label = reader.text("an interval text")?;
-                let span = WordSpan { word: label.clone(), start, end };
+                let span = WordSpan {
+                    word: label.clone(),
+                    start,
+                    end,
+                };
                 if let Some(problem) = span.problem() {
                     return Err(SyntaxError::new(line, format!("tier '{name}': {problem}")));
                 }
@@ -364,22 +431,34 @@ fn read_tier(reader: &mut TextGridReader) -> Result<Tier, SyntaxError> {
                     words.extend(split_row(&label, start, end));
                 }
             }
-            Ok(Tier { name, intervals: Some(words) })
+            Ok(Tier {
+                name,
+                intervals: Some(words),
+            })
         }
         "TextTier" => {
             for _ in 0..count {
                 reader.number("a point time")?;
                 reader.text("a point mark")?;
             }
-            Ok(Tier { name, intervals: None })
+            Ok(Tier {
+                name,
+                intervals: None,
+            })
         }
-        other => Err(SyntaxError::new(reader.last_line, format!("unknown tier class '{other}'"))),
+        other => Err(SyntaxError::new(
+            reader.last_line,
+            format!("unknown tier class '{other}'"),
+        )),
     }
 }
 
 fn pick_word_tier(tiers: Vec<Tier>) -> Result<Vec<WordSpan>, SyntaxError> {
     let names: Vec<String> = tiers.iter().map(|t| t.name.clone()).collect();
-    let mut interval_tiers: Vec<Tier> = tiers.into_iter().filter(|t| t.intervals.is_some()).collect();
+    let mut interval_tiers: Vec<Tier> = tiers
+        .into_iter()
+        .filter(|t| t.intervals.is_some())
+        .collect();
     let named = interval_tiers
         .iter()
         .position(|t| ["word", "words"].contains(&t.name.to_lowercase().as_str()));
@@ -393,17 +472,27 @@ fn pick_word_tier(tiers: Vec<Tier>) -> Result<Vec<WordSpan>, SyntaxError> {
             ));
         }
     };
-    Ok(interval_tiers.swap_remove(chosen).intervals.expect("interval tier"))
+    Ok(interval_tiers
+        .swap_remove(chosen)
+        .intervals
+        .expect("interval tier"))
 }
 
 /// Reads a transcript by its extension: `.tsv` (GENEA) or `.TextGrid` (Praat).
 pub fn read_transcript(path: &Path) -> Result<Vec<WordSpan>, FileError> {
-    let extension = path.extension().and_then(|e| e.to_str()).unwrap_or("").to_lowercase();
+    let extension = path
+        .extension()
+        .and_then(|e| e.to_str())
+        .unwrap_or("")
+        .to_lowercase();
     let parse = match extension.as_str() {
         "tsv" => parse_tsv,
         "textgrid" => parse_textgrid,
         _ => {
-            return Err(FileError::invalid(path, "unknown transcript format: expected a .tsv or .TextGrid file"));
+            return Err(FileError::invalid(
+                path,
+                "unknown transcript format: expected a .tsv or .TextGrid file",
+            ));
         }
     };
     parse(&read_text(path)?).map_err(|e| FileError::syntax(path, e))
@@ -424,7 +513,10 @@ impl SymbolSpan {
         // Character i covers [start + ⌊i·L/n⌋, start + ⌊(i+1)·L/n⌋): find the
         // last i whose first frame is at or before `frame`.
         let offset = frame - start;
-        let i = ((offset + 1) * n).div_ceil(length).saturating_sub(1).min(n - 1);
+        let i = ((offset + 1) * n)
+            .div_ceil(length)
+            .saturating_sub(1)
+            .min(n - 1);
         let first = start + i * length / n;
         let last = start + (i + 1) * length / n;
         (first <= frame && frame < last).then(|| self.symbols[i])
@@ -440,7 +532,10 @@ pub struct SymbolTrack {
 
 impl SymbolTrack {
     pub fn new(fps: f64) -> Self {
-        Self { fps, spans: Vec::new() }
+        Self {
+            fps,
+            spans: Vec::new(),
+        }
     }
 
     /// Adds a word; a word too short to cover a frame, or empty, adds nothing.
@@ -494,7 +589,11 @@ mod tests {
     use proptest::prelude::*;
 
     fn word(w: &str, start: f64, end: f64) -> WordSpan {
-        WordSpan { word: w.into(), start, end }
+        WordSpan {
+            word: w.into(),
+            start,
+            end,
+        }
     }
 
     #[test]
@@ -502,16 +601,23 @@ mod tests {
         let vocab = Vocabulary::build(["abc"]);
         let mut track = SymbolTrack::new(30.0);
         // Frames 3..10 (L = 7) for three characters: 3..5, 5..7, 7..10.
-        track.add(&word("ABC", 0.1, 1.0 / 3.0 + 0.001), &vocab).unwrap();
+        track
+            .add(&word("ABC", 0.1, 1.0 / 3.0 + 0.001), &vocab)
+            .unwrap();
         let (a, b, c) = (2, 3, 4);
-        assert_eq!(track.symbols(0..12), vec![0, 0, 0, a, a, b, b, c, c, c, 0, 0]);
+        assert_eq!(
+            track.symbols(0..12),
+            vec![0, 0, 0, a, a, b, b, c, c, c, 0, 0]
+        );
     }
 
     #[test]
     fn words_longer_than_their_frames_drop_characters() {
         let vocab = Vocabulary::build(["abcd"]);
         let mut track = SymbolTrack::new(30.0);
-        track.add(&word("abcd", 0.0, 2.0 / 30.0 + 1e-9), &vocab).unwrap();
+        track
+            .add(&word("abcd", 0.0, 2.0 / 30.0 + 1e-9), &vocab)
+            .unwrap();
         // L = 2, n = 4: characters 1 and 3 get frames 0 and 1.
         assert_eq!(track.symbols(0..3), vec![3, 5, 0]);
     }
@@ -526,16 +632,24 @@ mod tests {
     fn vocabulary_json_round_trips_and_rejects_bad_files() {
         let vocab = Vocabulary::default_english();
         assert_eq!(Vocabulary::from_json(&vocab.to_json()).unwrap(), vocab);
-        let err = Vocabulary::from_json(r#"{"format":"recell.vocab.v1","symbols":["<unk>","<pad>"]}"#).unwrap_err();
+        let err =
+            Vocabulary::from_json(r#"{"format":"recell.vocab.v1","symbols":["<unk>","<pad>"]}"#)
+                .unwrap_err();
         assert!(err.message.contains("must start with"), "{err}");
-        let err = Vocabulary::from_json(r#"{"format":"recell.vocab.v1","symbols":["<pad>","<unk>","ab"]}"#).unwrap_err();
+        let err = Vocabulary::from_json(
+            r#"{"format":"recell.vocab.v1","symbols":["<pad>","<unk>","ab"]}"#,
+        )
+        .unwrap_err();
         assert!(err.message.contains("symbols[2]"), "{err}");
     }
 
     #[test]
     fn tsv_rows_split_evenly_and_two_field_rows_are_a_space() {
         let words = parse_tsv("0.0\t1.0\thello big world\n1.5\t2.0\n").unwrap();
-        let spans: Vec<(&str, f64, f64)> = words.iter().map(|w| (w.word.as_str(), w.start, w.end)).collect();
+        let spans: Vec<(&str, f64, f64)> = words
+            .iter()
+            .map(|w| (w.word.as_str(), w.start, w.end))
+            .collect();
         assert_eq!(spans[0], ("hello", 0.0, 1.0 / 3.0));
         assert_eq!(spans[2], ("world", 2.0 / 3.0, 1.0));
         assert_eq!(spans[3], (" ", 1.5, 2.0));
@@ -544,9 +658,15 @@ mod tests {
     #[test]
     fn tsv_errors_name_line_and_value() {
         let err = parse_tsv("0\t1\ta\n0.5\tsoon\tb\n").unwrap_err();
-        assert_eq!((err.line, err.message.as_str()), (2, "end time 'soon' is not a number"));
+        assert_eq!(
+            (err.line, err.message.as_str()),
+            (2, "end time 'soon' is not a number")
+        );
         let err = parse_tsv("2.0\t1.0\tb\n").unwrap_err();
-        assert_eq!((err.line, err.message.as_str()), (1, "end time 1 is before start time 2"));
+        assert_eq!(
+            (err.line, err.message.as_str()),
+            (1, "end time 1 is before start time 2")
+        );
         let err = parse_tsv("-1\t1.0\tb\n").unwrap_err();
         assert!(err.message.contains("negative"), "{err}");
     }
@@ -565,8 +685,12 @@ mod tests {
     #[test]
     fn textgrid_errors_have_lines() {
         let text = std::fs::read_to_string("tests/data/speech/bobby_words.TextGrid").unwrap();
-        let err = parse_textgrid(&text.replacen("xmax = 0.41156462585", "xmax = 0.01", 1)).unwrap_err();
-        assert!(err.message.contains("end time 0.01 is before start time"), "{err}");
+        let err =
+            parse_textgrid(&text.replacen("xmax = 0.41156462585", "xmax = 0.01", 1)).unwrap_err();
+        assert!(
+            err.message.contains("end time 0.01 is before start time"),
+            "{err}"
+        );
         assert_eq!(err.line, 21);
         let err = parse_textgrid(&text[..text.len() / 2]).unwrap_err();
         assert!(err.message.contains("the file ends"), "{err}");

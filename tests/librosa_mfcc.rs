@@ -24,7 +24,11 @@ struct Agreement {
 
 fn compare(wav: &str, golden: &str) -> Agreement {
     let pcm = read_wav(Path::new(wav)).unwrap();
-    let ours = mfcc_matrix(&pcm, Arc::new(MfccPlan::new(MfccConfig::default()).unwrap())).unwrap();
+    let ours = mfcc_matrix(
+        &pcm,
+        Arc::new(MfccPlan::new(MfccConfig::default()).unwrap()),
+    )
+    .unwrap();
     let theirs = Matrix::read_npy(Path::new(golden)).unwrap();
     // librosa adds one frame centred on the very end of the recording, which
     // needs audio past the end; every other frame must line up.
@@ -38,7 +42,11 @@ fn compare(wav: &str, golden: &str) -> Agreement {
         let a: Vec<f64> = ours.column(c).map(f64::from).collect();
         let b: Vec<f64> = theirs.column(c).take(ours.rows()).map(f64::from).collect();
         let r = correlation(&a, &b);
-        let diff = a.iter().zip(&b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max);
+        let diff = a
+            .iter()
+            .zip(&b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f64::max);
         println!("{wav} coefficient {c:2}: r = {r:.6}, max |diff| = {diff:.4}");
         agreement.min_correlation = agreement.min_correlation.min(r);
         agreement.max_abs_diff = agreement.max_abs_diff.max(diff);

@@ -56,21 +56,37 @@ impl MfccConfig {
     fn validate(&self) -> Result<(), AudioError> {
         let bad = |message: String| Err(AudioError::Config(message));
         super::check_sample_rate(self.sample_rate)?;
-        if self.n_fft < 2 || self.n_fft % 2 != 0 {
-            return bad(format!("n_fft must be an even number of at least 2, not {}", self.n_fft));
+        if self.n_fft < 2 || !self.n_fft.is_multiple_of(2) {
+            return bad(format!(
+                "n_fft must be an even number of at least 2, not {}",
+                self.n_fft
+            ));
         }
         if self.hop_length == 0 || self.hop_length > self.n_fft / 2 {
-            return bad(format!("hop_length must lie in 1..={} (n_fft / 2), not {}", self.n_fft / 2, self.hop_length));
+            return bad(format!(
+                "hop_length must lie in 1..={} (n_fft / 2), not {}",
+                self.n_fft / 2,
+                self.hop_length
+            ));
         }
         let nyquist = self.sample_rate as f64 / 2.0;
         if !(0.0 <= self.fmin && self.fmin < self.fmax && self.fmax <= nyquist) {
-            return bad(format!("need 0 <= fmin < fmax <= {nyquist} Hz, not fmin {} and fmax {}", self.fmin, self.fmax));
+            return bad(format!(
+                "need 0 <= fmin < fmax <= {nyquist} Hz, not fmin {} and fmax {}",
+                self.fmin, self.fmax
+            ));
         }
         if self.n_mels == 0 || self.n_mfcc == 0 || self.n_mfcc > self.n_mels {
-            return bad(format!("need 1 <= n_mfcc <= n_mels, not n_mfcc {} and n_mels {}", self.n_mfcc, self.n_mels));
+            return bad(format!(
+                "need 1 <= n_mfcc <= n_mels, not n_mfcc {} and n_mels {}",
+                self.n_mfcc, self.n_mels
+            ));
         }
-        if !(self.power_floor > 0.0) {
-            return bad(format!("power_floor must be positive, not {}", self.power_floor));
+        if self.power_floor.is_nan() || self.power_floor <= 0.0 {
+            return bad(format!(
+                "power_floor must be positive, not {}",
+                self.power_floor
+            ));
         }
         Ok(())
     }
@@ -115,12 +131,20 @@ impl MfccPlan {
             *w = s * x;
         }
         self.fft
-            .process_with_scratch(&mut scratch.windowed, &mut scratch.spectrum, &mut scratch.fft)
+            .process_with_scratch(
+                &mut scratch.windowed,
+                &mut scratch.spectrum,
+                &mut scratch.fft,
+            )
             .expect("buffers come from the plan");
         let floor = self.config.power_floor as f32;
         for (log_mel, filter) in scratch.log_mel.iter_mut().zip(&self.filters) {
             let bins = &scratch.spectrum[filter.first_bin..filter.first_bin + filter.weights.len()];
-            let power: f32 = bins.iter().zip(&filter.weights).map(|(c, w)| c.norm_sqr() * w).sum();
+            let power: f32 = bins
+                .iter()
+                .zip(&filter.weights)
+                .map(|(c, w)| c.norm_sqr() * w)
+                .sum();
             *log_mel = 10.0 * power.max(floor).log10();
         }
         for (k, coefficient) in out.iter_mut().enumerate() {
@@ -168,14 +192,22 @@ impl MfccStream {
 
     /// Appends `n_mfcc` values to `out` for every frame that `samples` completes.
     pub fn push(&mut self, samples: &[f32], out: &mut Vec<f32>) {
-        let MfccConfig { n_fft, hop_length, n_mfcc, .. } = self.plan.config;
+        let MfccConfig {
+            n_fft,
+            hop_length,
+            n_mfcc,
+            ..
+        } = self.plan.config;
         self.window_samples.extend_from_slice(samples);
         let mut start = 0;
         while self.window_samples.len() - start >= n_fft {
             let at = out.len();
             out.resize(at + n_mfcc, 0.0);
-            self.plan
-                .frame(&self.window_samples[start..start + n_fft], &mut self.scratch, &mut out[at..]);
+            self.plan.frame(
+                &self.window_samples[start..start + n_fft],
+                &mut self.scratch,
+                &mut out[at..],
+            );
             start += hop_length;
         }
         self.window_samples.drain(..start);
@@ -245,9 +277,14 @@ fn orthonormal_dct_ii(n_out: usize, n_in: usize) -> Vec<f32> {
     let n = n_in as f64;
     (0..n_out)
         .flat_map(|k| {
-            let scale = if k == 0 { (1.0 / n).sqrt() } else { (2.0 / n).sqrt() };
+            let scale = if k == 0 {
+                (1.0 / n).sqrt()
+            } else {
+                (2.0 / n).sqrt()
+            };
             (0..n_in).map(move |i| {
-                (scale * (std::f64::consts::PI * k as f64 * (2 * i + 1) as f64 / (2.0 * n)).cos()) as f32
+                (scale * (std::f64::consts::PI * k as f64 * (2 * i + 1) as f64 / (2.0 * n)).cos())
+                    as f32
             })
         })
         .collect()
@@ -293,20 +330,43 @@ mod tests {
         let mut out = Vec::new();
         MfccStream::new(plan).push(&[0.0; 1600], &mut out);
         // All mel bands at -100 dB: only the DC coefficient is non-zero.
-        assert!((out[0] - (-100.0 * 64f32.sqrt())).abs() < 1e-2, "{}", out[0]);
+        assert!(
+            (out[0] - (-100.0 * 64f32.sqrt())).abs() < 1e-2,
+            "{}",
+            out[0]
+        );
         assert!(out[1..26].iter().all(|c| c.abs() < 1e-3));
     }
 
     #[test]
     fn bad_configurations_name_the_field() {
         let cases = [
-            MfccConfig { n_fft: 1601, ..Default::default() },
-            MfccConfig { hop_length: 0, ..Default::default() },
-            MfccConfig { fmax: 20000.0, ..Default::default() },
-            MfccConfig { n_mfcc: 65, ..Default::default() },
-            MfccConfig { power_floor: 0.0, ..Default::default() },
+            MfccConfig {
+                n_fft: 1601,
+                ..Default::default()
+            },
+            MfccConfig {
+                hop_length: 0,
+                ..Default::default()
+            },
+            MfccConfig {
+                fmax: 20000.0,
+                ..Default::default()
+            },
+            MfccConfig {
+                n_mfcc: 65,
+                ..Default::default()
+            },
+            MfccConfig {
+                power_floor: 0.0,
+                ..Default::default()
+            },
         ];
-        for (config, field) in cases.into_iter().zip(["n_fft", "hop_length", "fmax", "n_mfcc", "power_floor"]) {
+        for (config, field) in
+            cases
+                .into_iter()
+                .zip(["n_fft", "hop_length", "fmax", "n_mfcc", "power_floor"])
+        {
             let err = MfccPlan::new(config).err().unwrap().to_string();
             assert!(err.contains(field), "{err}");
         }

@@ -95,13 +95,19 @@ mod tests {
     fn frames_are_one_per_thirtieth_of_a_second() {
         let pcm = speech();
         let m = mfcc_matrix(pcm, plan()).unwrap();
-        assert_eq!(m.rows() as u64, pcm.samples.len() as u64 * 30 / pcm.sample_rate as u64);
+        assert_eq!(
+            m.rows() as u64,
+            pcm.samples.len() as u64 * 30 / pcm.sample_rate as u64
+        );
         assert_eq!(m.cols(), 26);
     }
 
     #[test]
     fn unsupported_rates_are_refused() {
-        assert_eq!(SpeechAudio::new(1000, plan()).err(), Some(AudioError::SampleRate(1000)));
+        assert_eq!(
+            SpeechAudio::new(1000, plan()).err(),
+            Some(AudioError::SampleRate(1000))
+        );
     }
 
     proptest! {

@@ -45,8 +45,14 @@ impl StreamResampler {
             None
         } else {
             let chunk = (input_rate / CHUNK_SECONDS_INVERSE).max(1) as usize;
-            let fft = Fft::<f32>::new(input_rate as usize, output_rate as usize, chunk, 1, FixedSync::Input)
-                .map_err(|_| AudioError::SampleRate(input_rate))?;
+            let fft = Fft::<f32>::new(
+                input_rate as usize,
+                output_rate as usize,
+                chunk,
+                1,
+                FixedSync::Input,
+            )
+            .map_err(|_| AudioError::SampleRate(input_rate))?;
             Some(fft)
         };
         let delay_left = converter.as_ref().map_or(0, |c| c.output_delay());
@@ -56,7 +62,10 @@ impl StreamResampler {
             input_rate,
             output_rate,
             input_total: 0,
-            output: OutputTrim { delay_left, emitted: 0 },
+            output: OutputTrim {
+                delay_left,
+                emitted: 0,
+            },
         })
     }
 
@@ -120,9 +129,19 @@ mod tests {
 
     #[test]
     fn output_length_follows_the_rate_ratio() {
-        for (rate_in, n) in [(48000, 48000), (44100, 12345), (8000, 801), (16000, 1), (22050, 0)] {
+        for (rate_in, n) in [
+            (48000, 48000),
+            (44100, 12345),
+            (8000, 801),
+            (16000, 1),
+            (22050, 0),
+        ] {
             let out = resample_all(rate_in, 24000, &vec![0.1; n]);
-            assert_eq!(out.len() as u64, n as u64 * 24000 / rate_in as u64, "{rate_in} Hz, {n} samples");
+            assert_eq!(
+                out.len() as u64,
+                n as u64 * 24000 / rate_in as u64,
+                "{rate_in} Hz, {n} samples"
+            );
         }
     }
 
@@ -136,19 +155,36 @@ mod tests {
         }
         let det = ss * cc - sc * sc;
         let (a, b) = ((ys * cc - yc * sc) / det, (yc * ss - ys * sc) / det);
-        ((a * a + b * b).sqrt(), b.atan2(a) / (std::f64::consts::TAU * freq))
+        (
+            (a * a + b * b).sqrt(),
+            b.atan2(a) / (std::f64::consts::TAU * freq),
+        )
     }
 
     #[test]
     fn a_sine_keeps_its_level_and_timing() {
-        for (rate_in, freq) in [(44100, 440.0), (48000, 3000.0), (16000, 440.0), (8000, 1000.0), (22050, 7000.0)] {
-            let input: Vec<f32> =
-                (0..rate_in).map(|n| (std::f64::consts::TAU * freq * n as f64 / rate_in as f64).sin() as f32).collect();
-            let (amplitude, offset) = fit_sine(&resample_all(rate_in, 24000, &input), freq, 24000.0);
-            assert!((amplitude - 1.0).abs() < 1e-3, "{rate_in} Hz: amplitude {amplitude}");
+        for (rate_in, freq) in [
+            (44100, 440.0),
+            (48000, 3000.0),
+            (16000, 440.0),
+            (8000, 1000.0),
+            (22050, 7000.0),
+        ] {
+            let input: Vec<f32> = (0..rate_in)
+                .map(|n| (std::f64::consts::TAU * freq * n as f64 / rate_in as f64).sin() as f32)
+                .collect();
+            let (amplitude, offset) =
+                fit_sine(&resample_all(rate_in, 24000, &input), freq, 24000.0);
+            assert!(
+                (amplitude - 1.0).abs() < 1e-3,
+                "{rate_in} Hz: amplitude {amplitude}"
+            );
             // rubato reports its delay in whole output samples; with an odd
             // FFT block (44.1 kHz) the true delay is half an input sample off.
-            assert!(offset.abs() <= 0.5 / rate_in as f64 + 1e-7, "{rate_in} Hz: offset {offset} s");
+            assert!(
+                offset.abs() <= 0.5 / rate_in as f64 + 1e-7,
+                "{rate_in} Hz: offset {offset} s"
+            );
         }
     }
 

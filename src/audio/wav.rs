@@ -22,14 +22,26 @@ impl Pcm {
 
 /// Reads a WAV file and mixes its channels down to mono.
 pub fn read_wav(path: &Path) -> Result<Pcm, FileError> {
-    let not_wav = |e: hound::Error| FileError::invalid(path, format!("cannot read this WAV file: {e}"));
+    let not_wav = |e: hound::Error| {
+        FileError::invalid(
+            path,
+            format!(
+                "cannot read this WAV file (recell reads 8/16/24/32-bit integer and 32-bit float PCM): {e}"
+            ),
+        )
+    };
     let reader = WavReader::open(path).map_err(|e| match e {
-        hound::Error::IoError(io) if io.kind() == std::io::ErrorKind::NotFound => FileError::io(path, io),
+        hound::Error::IoError(io) if io.kind() == std::io::ErrorKind::NotFound => {
+            FileError::io(path, io)
+        }
         other => not_wav(other),
     })?;
     let spec = reader.spec();
     let interleaved: Vec<f32> = match (spec.sample_format, spec.bits_per_sample) {
-        (SampleFormat::Float, 32) => reader.into_samples::<f32>().collect::<Result<_, _>>().map_err(not_wav)?,
+        (SampleFormat::Float, 32) => reader
+            .into_samples::<f32>()
+            .collect::<Result<_, _>>()
+            .map_err(not_wav)?,
         (SampleFormat::Int, bits @ 1..=32) => {
             let scale = 1.0 / (1u64 << (bits - 1)) as f32;
             reader
@@ -39,10 +51,16 @@ pub fn read_wav(path: &Path) -> Result<Pcm, FileError> {
                 .map_err(not_wav)?
         }
         (format, bits) => {
-            let kind = if format == SampleFormat::Float { "float" } else { "integer" };
+            let kind = if format == SampleFormat::Float {
+                "float"
+            } else {
+                "integer"
+            };
             return Err(FileError::invalid(
                 path,
-                format!("{bits}-bit {kind} samples are not supported (use 8/16/24/32-bit integer or 32-bit float PCM)"),
+                format!(
+                    "{bits}-bit {kind} samples are not supported (use 8/16/24/32-bit integer or 32-bit float PCM)"
+                ),
             ));
         }
     };
@@ -50,7 +68,10 @@ pub fn read_wav(path: &Path) -> Result<Pcm, FileError> {
         return Err(FileError::invalid(path, "the file holds no audio samples"));
     }
     if let Some(index) = interleaved.iter().position(|s| !s.is_finite()) {
-        return Err(FileError::invalid(path, format!("sample {index} is not a finite number")));
+        return Err(FileError::invalid(
+            path,
+            format!("sample {index} is not a finite number"),
+        ));
     }
     Ok(Pcm {
         sample_rate: spec.sample_rate,
@@ -119,9 +140,15 @@ mod tests {
                 write(&path, channels, bits, format, &frames);
                 let pcm = read_wav(&path).unwrap();
                 assert_eq!(pcm.sample_rate, 16000);
-                let expected: Vec<f64> = frames.iter().map(|f| f[..channels as usize].iter().sum::<f64>() / channels as f64).collect();
+                let expected: Vec<f64> = frames
+                    .iter()
+                    .map(|f| f[..channels as usize].iter().sum::<f64>() / channels as f64)
+                    .collect();
                 for (got, want) in pcm.samples.iter().zip(&expected) {
-                    assert!((*got as f64 - want).abs() <= tolerance, "{bits}-bit {channels}ch: {got} vs {want}");
+                    assert!(
+                        (*got as f64 - want).abs() <= tolerance,
+                        "{bits}-bit {channels}ch: {got} vs {want}"
+                    );
                 }
             }
         }
@@ -133,19 +160,31 @@ mod tests {
         let empty = dir.path().join("empty.wav");
         write(&empty, 1, 16, SampleFormat::Int, &[]);
         let err = read_wav(&empty).unwrap_err().to_string();
-        assert!(err.contains("empty.wav") && err.contains("no audio samples"), "{err}");
+        assert!(
+            err.contains("empty.wav") && err.contains("no audio samples"),
+            "{err}"
+        );
 
         let corrupt = dir.path().join("corrupt.wav");
         std::fs::write(&corrupt, b"RIFF\x10\x00\x00\x00WAVEjunkjunk").unwrap();
         let err = read_wav(&corrupt).unwrap_err().to_string();
-        assert!(err.contains("corrupt.wav") && err.contains("cannot read this WAV file"), "{err}");
+        assert!(
+            err.contains("corrupt.wav") && err.contains("cannot read this WAV file"),
+            "{err}"
+        );
     }
 
     #[test]
     fn non_finite_float_samples_are_refused() {
         let dir = tempfile::tempdir().unwrap();
         let path = dir.path().join("nan.wav");
-        write(&path, 1, 32, SampleFormat::Float, &[[0.0, 0.0], [f64::NAN, 0.0]]);
+        write(
+            &path,
+            1,
+            32,
+            SampleFormat::Float,
+            &[[0.0, 0.0], [f64::NAN, 0.0]],
+        );
         let err = read_wav(&path).unwrap_err().to_string();
         assert!(err.contains("sample 1 is not a finite number"), "{err}");
     }

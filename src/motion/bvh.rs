@@ -29,7 +29,7 @@ impl Motion {
     pub fn new(skeleton: Skeleton, frame_time: f64, values: Vec<f64>) -> Self {
         let width = skeleton.channel_count();
         assert!(
-            width == 0 && values.is_empty() || width > 0 && values.len() % width == 0,
+            width == 0 && values.is_empty() || width > 0 && values.len().is_multiple_of(width),
             "motion values are not whole frames"
         );
         Self {
@@ -74,7 +74,12 @@ impl Motion {
         let mut text = String::from("HIERARCHY\n");
         let children = children_of(&self.skeleton);
         write_joint(&mut text, &self.skeleton, &children, 0, 0);
-        let _ = writeln!(text, "MOTION\nFrames: {}\nFrame Time: {}", self.frame_count(), self.frame_time);
+        let _ = writeln!(
+            text,
+            "MOTION\nFrames: {}\nFrame Time: {}",
+            self.frame_count(),
+            self.frame_time
+        );
         for index in 0..self.frame_count() {
             for (column, value) in self.frame(index).iter().enumerate() {
                 let separator = if column == 0 { "" } else { " " };
@@ -96,19 +101,34 @@ fn children_of(skeleton: &Skeleton) -> Vec<Vec<usize>> {
     children
 }
 
-fn write_joint(text: &mut String, skeleton: &Skeleton, children: &[Vec<usize>], index: usize, depth: usize) {
+fn write_joint(
+    text: &mut String,
+    skeleton: &Skeleton,
+    children: &[Vec<usize>],
+    index: usize,
+    depth: usize,
+) {
     let joint = &skeleton.joints()[index];
     let indent = "\t".repeat(depth);
     let keyword = if depth == 0 { "ROOT" } else { "JOINT" };
     let _ = writeln!(text, "{indent}{keyword} {}\n{indent}{{", joint.name);
     let _ = writeln!(text, "{indent}\tOFFSET {}", format_vector(joint.offset));
     let names: Vec<String> = joint.channels.iter().map(|c| c.name()).collect();
-    let _ = writeln!(text, "{indent}\tCHANNELS {} {}", names.len(), names.join(" "));
+    let _ = writeln!(
+        text,
+        "{indent}\tCHANNELS {} {}",
+        names.len(),
+        names.join(" ")
+    );
     for &child in &children[index] {
         write_joint(text, skeleton, children, child, depth + 1);
     }
     if let Some(end) = joint.end_site {
-        let _ = writeln!(text, "{indent}\tEnd Site\n{indent}\t{{\n{indent}\t\tOFFSET {}\n{indent}\t}}", format_vector(end));
+        let _ = writeln!(
+            text,
+            "{indent}\tEnd Site\n{indent}\t{{\n{indent}\t\tOFFSET {}\n{indent}\t}}",
+            format_vector(end)
+        );
     }
     let _ = writeln!(text, "{indent}}}");
 }
@@ -120,9 +140,15 @@ fn format_vector(v: DVec3) -> String {
 /// Parses a whole BVH file.
 pub fn parse(text: &str) -> Result<Motion, SyntaxError> {
     let lines: Vec<&str> = text.lines().collect();
-    let motion_line = lines.iter().position(|l| l.trim() == "MOTION").ok_or_else(|| {
-        SyntaxError::new(lines.len().max(1), "no MOTION section (is the file truncated?)")
-    })?;
+    let motion_line = lines
+        .iter()
+        .position(|l| l.trim() == "MOTION")
+        .ok_or_else(|| {
+            SyntaxError::new(
+                lines.len().max(1),
+                "no MOTION section (is the file truncated?)",
+            )
+        })?;
     let skeleton = HierarchyParser::new(&lines[..motion_line]).parse()?;
     let frames = parse_frames(&lines, motion_line, skeleton.channel_count())?;
     Ok(Motion::new(skeleton, frames.frame_time, frames.values))
@@ -156,7 +182,10 @@ impl<'a> HierarchyParser<'a> {
         self.expect("ROOT")?;
         self.parse_joint(None)?;
         if let Some((line, token)) = self.peek() {
-            return Err(SyntaxError::new(line, format!("unexpected '{token}' after the root joint (only one ROOT is supported)")));
+            return Err(SyntaxError::new(
+                line,
+                format!("unexpected '{token}' after the root joint (only one ROOT is supported)"),
+            ));
         }
         let end_line = self.end_line;
         Skeleton::new(self.joints).map_err(|message| SyntaxError::new(end_line, message))
@@ -168,7 +197,10 @@ impl<'a> HierarchyParser<'a> {
 
     fn take(&mut self, wanted: &str) -> Result<(usize, &'a str), SyntaxError> {
         let token = self.peek().ok_or_else(|| {
-            SyntaxError::new(self.end_line, format!("the hierarchy ends where {wanted} was expected (missing '}}'?)"))
+            SyntaxError::new(
+                self.end_line,
+                format!("the hierarchy ends where {wanted} was expected (missing '}}'?)"),
+            )
         })?;
         self.next += 1;
         Ok(token)
@@ -177,18 +209,26 @@ impl<'a> HierarchyParser<'a> {
     fn expect(&mut self, keyword: &str) -> Result<usize, SyntaxError> {
         let (line, token) = self.take(&format!("'{keyword}'"))?;
         if token != keyword {
-            return Err(SyntaxError::new(line, format!("expected '{keyword}', found '{token}'")));
+            return Err(SyntaxError::new(
+                line,
+                format!("expected '{keyword}', found '{token}'"),
+            ));
         }
         Ok(line)
     }
 
     fn number(&mut self, what: &str) -> Result<f64, SyntaxError> {
         let (line, token) = self.take(what)?;
-        parse_finite(token).ok_or_else(|| SyntaxError::new(line, format!("{what}: '{token}' is not a number")))
+        parse_finite(token)
+            .ok_or_else(|| SyntaxError::new(line, format!("{what}: '{token}' is not a number")))
     }
 
     fn vector(&mut self, what: &str) -> Result<DVec3, SyntaxError> {
-        Ok(DVec3::new(self.number(what)?, self.number(what)?, self.number(what)?))
+        Ok(DVec3::new(
+            self.number(what)?,
+            self.number(what)?,
+            self.number(what)?,
+        ))
     }
 
     /// The joint name: every token left on the keyword's line.
@@ -223,24 +263,38 @@ impl<'a> HierarchyParser<'a> {
             let (line, token) = self.take(&wanted)?;
             match token {
                 "OFFSET" => {
-                    self.joints[index].offset = self.vector(&format!("OFFSET of joint '{name}'"))?;
+                    self.joints[index].offset =
+                        self.vector(&format!("OFFSET of joint '{name}'"))?;
                     has_offset = true;
                 }
                 "CHANNELS" => self.joints[index].channels = self.channels(&name)?,
                 "JOINT" => self.parse_joint(Some(index))?,
                 "End" => self.joints[index].end_site = Some(self.end_site(&name)?),
                 "}" if has_offset => return Ok(()),
-                "}" => return Err(SyntaxError::new(line, format!("joint '{name}' has no OFFSET"))),
-                other => return Err(SyntaxError::new(line, format!("unexpected '{other}' in joint '{name}'"))),
+                "}" => {
+                    return Err(SyntaxError::new(
+                        line,
+                        format!("joint '{name}' has no OFFSET"),
+                    ));
+                }
+                other => {
+                    return Err(SyntaxError::new(
+                        line,
+                        format!("unexpected '{other}' in joint '{name}'"),
+                    ));
+                }
             }
         }
     }
 
     fn channels(&mut self, joint: &str) -> Result<Vec<Channel>, SyntaxError> {
         let (line, count) = self.take("the channel count")?;
-        let count: usize = count
-            .parse()
-            .map_err(|_| SyntaxError::new(line, format!("joint '{joint}': channel count '{count}' is not a whole number")))?;
+        let count: usize = count.parse().map_err(|_| {
+            SyntaxError::new(
+                line,
+                format!("joint '{joint}': channel count '{count}' is not a whole number"),
+            )
+        })?;
         let mut channels = Vec::with_capacity(count);
         for found in 0..count {
             let (line, token) = self.take("a channel name")?;
@@ -284,26 +338,44 @@ fn parse_frames(lines: &[&str], motion_line: usize, width: usize) -> Result<Fram
         .map(|(i, l)| (i + 1, l.trim()))
         .filter(|(_, l)| !l.is_empty());
     let last_line = lines.len();
-    let (line, text) = rest.next().ok_or_else(|| SyntaxError::new(last_line, "missing 'Frames:' after MOTION"))?;
+    let (line, text) = rest
+        .next()
+        .ok_or_else(|| SyntaxError::new(last_line, "missing 'Frames:' after MOTION"))?;
     let declared = header_value(line, text, "Frames:")?
         .parse::<usize>()
         .map_err(|_| SyntaxError::new(line, "'Frames:' is not a whole number"))?;
-    let (line, text) = rest.next().ok_or_else(|| SyntaxError::new(last_line, "missing 'Frame Time:'"))?;
+    let (line, text) = rest
+        .next()
+        .ok_or_else(|| SyntaxError::new(last_line, "missing 'Frame Time:'"))?;
     let frame_time = header_value(line, text, "Frame Time:")?;
     let frame_time = parse_finite(frame_time)
         .filter(|t| *t > 0.0)
-        .ok_or_else(|| SyntaxError::new(line, format!("'Frame Time: {frame_time}' is not a positive number")))?;
+        .ok_or_else(|| {
+            SyntaxError::new(
+                line,
+                format!("'Frame Time: {frame_time}' is not a positive number"),
+            )
+        })?;
 
     let mut values = Vec::with_capacity(declared * width);
     let mut frame_count = 0;
     for (line, text) in rest {
         if frame_count == declared {
-            return Err(SyntaxError::new(line, format!("more frames than the {declared} that 'Frames:' declares")));
+            return Err(SyntaxError::new(
+                line,
+                format!("more frames than the {declared} that 'Frames:' declares"),
+            ));
         }
         let before = values.len();
         for (column, token) in text.split_whitespace().enumerate() {
             let value = parse_finite(token).ok_or_else(|| {
-                SyntaxError::new(line, format!("frame {frame_count}, value {}: '{token}' is not a number", column + 1))
+                SyntaxError::new(
+                    line,
+                    format!(
+                        "frame {frame_count}, value {}: '{token}' is not a number",
+                        column + 1
+                    ),
+                )
             })?;
             values.push(value);
         }
@@ -311,7 +383,9 @@ fn parse_frames(lines: &[&str], motion_line: usize, width: usize) -> Result<Fram
         if found != width {
             return Err(SyntaxError::new(
                 line,
-                format!("frame {frame_count} has {found} values but the hierarchy has {width} channels"),
+                format!(
+                    "frame {frame_count} has {found} values but the hierarchy has {width} channels"
+                ),
             ));
         }
         frame_count += 1;
@@ -319,7 +393,9 @@ fn parse_frames(lines: &[&str], motion_line: usize, width: usize) -> Result<Fram
     if frame_count < declared {
         return Err(SyntaxError::new(
             last_line,
-            format!("'Frames:' declares {declared} frames but the file holds {frame_count} (is it truncated?)"),
+            format!(
+                "'Frames:' declares {declared} frames but the file holds {frame_count} (is it truncated?)"
+            ),
         ));
     }
     Ok(Frames { frame_time, values })
@@ -329,10 +405,15 @@ fn parse_frames(lines: &[&str], motion_line: usize, width: usize) -> Result<Fram
 fn header_value<'a>(line: usize, text: &'a str, label: &str) -> Result<&'a str, SyntaxError> {
     let normalised_label: Vec<&str> = label.split_whitespace().collect();
     let tokens: Vec<&str> = text.split_whitespace().collect();
-    if tokens.len() == normalised_label.len() + 1 && tokens[..normalised_label.len()] == normalised_label[..] {
+    if tokens.len() == normalised_label.len() + 1
+        && tokens[..normalised_label.len()] == normalised_label[..]
+    {
         Ok(tokens[normalised_label.len()])
     } else {
-        Err(SyntaxError::new(line, format!("expected '{label} <number>', found '{text}'")))
+        Err(SyntaxError::new(
+            line,
+            format!("expected '{label} <number>', found '{text}'"),
+        ))
     }
 }
 
@@ -363,7 +444,8 @@ mod tests {
     #[test]
     fn rest_bvh_and_skeleton_json_agree() {
         let from_bvh = Motion::read(Path::new(REST)).unwrap().skeleton;
-        let from_json = Skeleton::load_json(Path::new("../shared/reference/genea2022-skeleton.json")).unwrap();
+        let from_json =
+            Skeleton::load_json(Path::new("../shared/reference/genea2022-skeleton.json")).unwrap();
         assert!(from_bvh.same_hierarchy(&from_json));
         for (a, b) in from_bvh.joints().iter().zip(from_json.joints()) {
             assert!((a.offset - b.offset).length() < 1e-6, "{}", a.name);
@@ -379,7 +461,9 @@ mod tests {
     #[test]
     fn write_then_read_is_exact_to_printed_precision() {
         let m = parse(SMALL).unwrap();
-        let values: Vec<f64> = (0..18).map(|i| (i as f64 * 1.234_567_891_3).sin() * 179.0).collect();
+        let values: Vec<f64> = (0..18)
+            .map(|i| (i as f64 * 1.234_567_891_3).sin() * 179.0)
+            .collect();
         let m = Motion::new(m.skeleton, m.frame_time, values);
         let text = m.to_bvh_string();
         let back = parse(&text).unwrap();
@@ -394,26 +478,43 @@ mod tests {
     fn missing_brace_names_the_joint_and_its_line() {
         let text = SMALL.replace("    }\n  }\n}\n", "    }\n  }\n");
         let err = error_of(&text);
-        assert!(err.message.contains("closing joint 'hips' (opened on line 3)"), "{err}");
+        assert!(
+            err.message
+                .contains("closing joint 'hips' (opened on line 3)"),
+            "{err}"
+        );
     }
 
     #[test]
     fn wrong_channel_count_is_reported() {
         let err = error_of(&SMALL.replace("CHANNELS 3 Zrotation", "CHANNELS 4 Zrotation"));
         assert_eq!(err.line, 10);
-        assert!(err.message.contains("declares 4 channels but lists 3"), "{err}");
+        assert!(
+            err.message.contains("declares 4 channels but lists 3"),
+            "{err}"
+        );
         let err = error_of(&SMALL.replace("CHANNELS 3 Zrotation", "CHANNELS 2 Zrotation"));
-        assert!(err.message.contains("declares 2 channels but lists more"), "{err}");
+        assert!(
+            err.message.contains("declares 2 channels but lists more"),
+            "{err}"
+        );
     }
 
     #[test]
     fn short_frame_and_bad_number_are_reported_with_line() {
         let err = error_of(&SMALL.replace("4 5 6 40 50 60 4 5 6", "4 5 6 40 50 60 4 5"));
         assert_eq!(err.line, 20);
-        assert!(err.message.contains("frame 1 has 8 values but the hierarchy has 9 channels"), "{err}");
+        assert!(
+            err.message
+                .contains("frame 1 has 8 values but the hierarchy has 9 channels"),
+            "{err}"
+        );
         let err = error_of(&SMALL.replace("40 50", "40 fifty"));
         assert_eq!(err.line, 20);
-        assert!(err.message.contains("value 5: 'fifty' is not a number"), "{err}");
+        assert!(
+            err.message.contains("value 5: 'fifty' is not a number"),
+            "{err}"
+        );
         let err = error_of(&SMALL.replace("40 50", "40 NaN"));
         assert!(err.message.contains("'NaN' is not a number"), "{err}");
     }
@@ -421,14 +522,19 @@ mod tests {
     #[test]
     fn truncated_files_are_reported() {
         let err = error_of(&SMALL.replace("4 5 6 40 50 60 4 5 6\n", ""));
-        assert!(err.message.contains("declares 2 frames but the file holds 1"), "{err}");
+        assert!(
+            err.message
+                .contains("declares 2 frames but the file holds 1"),
+            "{err}"
+        );
         let err = error_of(&SMALL[..SMALL.find("MOTION").unwrap()]);
         assert!(err.message.contains("no MOTION section"), "{err}");
     }
 
     #[test]
     fn reads_other_hierarchies() {
-        for (file, joints, frames) in [("test_freebvh.bvh", 0, 69), ("test_mocapbank.bvh", 0, 455)] {
+        for (file, joints, frames) in [("test_freebvh.bvh", 0, 69), ("test_mocapbank.bvh", 0, 455)]
+        {
             let m = Motion::read(&Path::new("../shared/data/bvh").join(file)).unwrap();
             assert!(m.skeleton.joints().len() > joints, "{file}");
             assert_eq!(m.frame_count(), frames, "{file}");

@@ -38,15 +38,24 @@ mod tests {
         let p = joint_positions(&m.skeleton, m.frame(0));
         // Root at (1,2,3) turned 90° about Y: +X becomes -Z.
         assert!((p[0] - DVec3::new(1.0, 2.0, 3.0)).length() < 1e-12);
-        assert!((p[1] - DVec3::new(1.0, 2.0, -7.0)).length() < 1e-12, "{}", p[1]);
+        assert!(
+            (p[1] - DVec3::new(1.0, 2.0, -7.0)).length() < 1e-12,
+            "{}",
+            p[1]
+        );
         // b turns 90° about Z, so c's +Y offset points along -X in b's
         // parent frame, which the root maps to +Z.
-        assert!((p[2] - DVec3::new(1.0, 2.0, -2.0)).length() < 1e-12, "{}", p[2]);
+        assert!(
+            (p[2] - DVec3::new(1.0, 2.0, -2.0)).length() < 1e-12,
+            "{}",
+            p[2]
+        );
     }
 
     #[test]
     fn rest_pose_positions_sum_offsets_when_unrotated() {
-        let m = parse(&TWO_BONES.replace("1 2 3 0 0 90 90 0 0 0 0 0", "0 0 0 0 0 0 0 0 0 0 0 0")).unwrap();
+        let m = parse(&TWO_BONES.replace("1 2 3 0 0 90 90 0 0 0 0 0", "0 0 0 0 0 0 0 0 0 0 0 0"))
+            .unwrap();
         let p = joint_positions(&m.skeleton, m.frame(0));
         assert_eq!(p[2], DVec3::new(10.0, 5.0, 0.0));
     }

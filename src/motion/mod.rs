@@ -17,7 +17,9 @@ use crate::error::FileError;
 
 /// Loads a skeleton from a `.json` skeleton file or from a BVH file's hierarchy.
 pub fn load_skeleton(path: &Path) -> Result<Skeleton, FileError> {
-    let is_json = path.extension().is_some_and(|e| e.eq_ignore_ascii_case("json"));
+    let is_json = path
+        .extension()
+        .is_some_and(|e| e.eq_ignore_ascii_case("json"));
     if is_json {
         Skeleton::load_json(path)
     } else {

@@ -15,7 +15,9 @@ const AXES: [&str; 3] = ["x", "y", "z"];
 /// Column names: `<root>.position.x` ... then `<joint>.rotvec.x` ... per joint.
 pub fn pose_feature_names(skeleton: &Skeleton) -> Vec<String> {
     let joints = skeleton.joints();
-    let root = AXES.iter().map(|a| format!("{}.position.{a}", joints[0].name));
+    let root = AXES
+        .iter()
+        .map(|a| format!("{}.position.{a}", joints[0].name));
     let rotations = joints
         .iter()
         .flat_map(|j| AXES.iter().map(move |a| format!("{}.rotvec.{a}", j.name)));
@@ -58,7 +60,13 @@ fn write_vector(out: &mut [f32], v: DVec3) {
 /// become Euler angles in each joint's channel order, the root's position
 /// channels take the root position, every other position channel its offset.
 pub fn frame_from_pose_features(skeleton: &Skeleton, features: &[f32]) -> Vec<f64> {
-    let vector = |at: usize| DVec3::new(features[at] as f64, features[at + 1] as f64, features[at + 2] as f64);
+    let vector = |at: usize| {
+        DVec3::new(
+            features[at] as f64,
+            features[at + 1] as f64,
+            features[at + 2] as f64,
+        )
+    };
     let mut frame = Vec::with_capacity(skeleton.channel_count());
     for (index, joint) in skeleton.joints().iter().enumerate() {
         let translation = if index == 0 { vector(0) } else { joint.offset };
@@ -68,7 +76,11 @@ pub fn frame_from_pose_features(skeleton: &Skeleton, features: &[f32]) -> Vec<f6
             frame.push(match channel {
                 Channel::Position(axis) => translation[axis.index()],
                 Channel::Rotation(axis) => {
-                    let slot = order.axes().iter().position(|a| a == axis).expect("axis in order");
+                    let slot = order
+                        .axes()
+                        .iter()
+                        .position(|a| a == axis)
+                        .expect("axis in order");
                     angles[slot].to_degrees()
                 }
             });
@@ -104,7 +116,10 @@ mod tests {
         let features = pose_features(&m);
         for col in 3..features.cols() {
             let column: Vec<f32> = features.column(col).collect();
-            let biggest_step = column.windows(2).map(|w| (w[1] - w[0]).abs()).fold(0.0, f32::max);
+            let biggest_step = column
+                .windows(2)
+                .map(|w| (w[1] - w[0]).abs())
+                .fold(0.0, f32::max);
             // A flip at angle π would jump by about 2π.
             assert!(biggest_step < 3.0, "column {col} jumps by {biggest_step}");
         }

@@ -145,8 +145,8 @@ pub fn radians_to_degrees(angles: [f64; 3]) -> [f64; 3] {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use std::f64::consts::PI;
     use proptest::prelude::*;
+    use std::f64::consts::PI;
 
     /// Wraps an angle into (-π, π].
     fn wrap_angle(angle: f64) -> f64 {
@@ -164,13 +164,18 @@ mod tests {
     ];
 
     fn max_abs_diff(a: &DMat3, b: &DMat3) -> f64 {
-        (*a - *b).to_cols_array().iter().fold(0.0, |m, x| m.max(x.abs()))
+        (*a - *b)
+            .to_cols_array()
+            .iter()
+            .fold(0.0, |m, x| m.max(x.abs()))
     }
 
     #[test]
     fn zxy_is_z_then_x_then_y_intrinsic() {
         let m = EulerOrder::ZXY.to_matrix([0.3, -0.2, 0.9]);
-        let expected = DMat3::from_rotation_z(0.3) * DMat3::from_rotation_x(-0.2) * DMat3::from_rotation_y(0.9);
+        let expected = DMat3::from_rotation_z(0.3)
+            * DMat3::from_rotation_x(-0.2)
+            * DMat3::from_rotation_y(0.9);
         assert!(max_abs_diff(&m, &expected) < 1e-15);
     }
 

@@ -75,19 +75,21 @@ impl Joint {
     }
 
     pub fn has_position_channels(&self) -> bool {
-        self.channels.iter().any(|c| matches!(c, Channel::Position(_)))
+        self.channels
+            .iter()
+            .any(|c| matches!(c, Channel::Position(_)))
     }
 
     /// The local rotation given this joint's channel values (degrees for
     /// rotations): the product of the rotation channels in channel order.
     pub fn local_rotation(&self, values: &[f64]) -> DMat3 {
-        self.channels
-            .iter()
-            .zip(values)
-            .fold(DMat3::IDENTITY, |m, (channel, value)| match channel {
+        self.channels.iter().zip(values).fold(
+            DMat3::IDENTITY,
+            |m, (channel, value)| match channel {
                 Channel::Rotation(axis) => m * axis.rotation(value.to_radians()),
                 Channel::Position(_) => m,
-            })
+            },
+        )
     }
 
     /// The translation from the parent: the offset, with any axis that has a
@@ -118,7 +120,12 @@ impl Skeleton {
         }
         for (index, joint) in joints.iter().enumerate() {
             match joint.parent {
-                None if index != 0 => return Err(format!("joint '{}' has no parent but is not the first joint", joint.name)),
+                None if index != 0 => {
+                    return Err(format!(
+                        "joint '{}' has no parent but is not the first joint",
+                        joint.name
+                    ));
+                }
                 Some(parent) if parent >= index => {
                     return Err(format!("joint '{}' comes before its parent", joint.name));
                 }
@@ -136,7 +143,10 @@ impl Skeleton {
                 Some(this)
             })
             .collect();
-        Ok(Self { joints, channel_starts })
+        Ok(Self {
+            joints,
+            channel_starts,
+        })
     }
 
     pub fn joints(&self) -> &[Joint] {
@@ -144,7 +154,8 @@ impl Skeleton {
     }
 
     pub fn channel_count(&self) -> usize {
-        self.channel_starts.last().copied().unwrap_or(0) + self.joints.last().map_or(0, |j| j.channels.len())
+        self.channel_starts.last().copied().unwrap_or(0)
+            + self.joints.last().map_or(0, |j| j.channels.len())
     }
 
     /// The columns of a MOTION frame that belong to joint `index`.
@@ -172,7 +183,8 @@ impl Skeleton {
     pub fn from_json(text: &str) -> Result<Self, SyntaxError> {
         let file: SkeletonJson =
             serde_json::from_str(text).map_err(|e| SyntaxError::new(e.line(), e.to_string()))?;
-        file.into_skeleton().map_err(|message| SyntaxError::new(1, message))
+        file.into_skeleton()
+            .map_err(|message| SyntaxError::new(1, message))
     }
 
     pub fn load_json(path: &Path) -> Result<Self, FileError> {
@@ -216,17 +228,22 @@ impl SkeletonJson {
         for j in self.joints {
             let parent = match &j.parent {
                 None => None,
-                Some(name) => Some(
-                    joints
-                        .iter()
-                        .position(|p| &p.name == name)
-                        .ok_or_else(|| format!("joint '{}': parent '{name}' is not listed before it", j.name))?,
-                ),
+                Some(name) => {
+                    Some(joints.iter().position(|p| &p.name == name).ok_or_else(|| {
+                        format!(
+                            "joint '{}': parent '{name}' is not listed before it",
+                            j.name
+                        )
+                    })?)
+                }
             };
             let channels = j
                 .channels
                 .iter()
-                .map(|c| Channel::parse(c).ok_or_else(|| format!("joint '{}': unknown channel '{c}'", j.name)))
+                .map(|c| {
+                    Channel::parse(c)
+                        .ok_or_else(|| format!("joint '{}': unknown channel '{c}'", j.name))
+                })
                 .collect::<Result<_, _>>()?;
             joints.push(Joint {
                 name: j.name,
@@ -254,7 +271,11 @@ mod tests {
         assert_eq!(s.joints().len(), 83);
         assert_eq!(s.channel_count(), 498);
         assert_eq!(s.channel_range(1), 6..12);
-        assert!(s.joints().iter().all(|j| j.rotation_order() == EulerOrder::ZXY));
+        assert!(
+            s.joints()
+                .iter()
+                .all(|j| j.rotation_order() == EulerOrder::ZXY)
+        );
         assert_eq!(s.joints()[1].name, "b_root");
         assert_eq!(s.joints()[1].parent, Some(0));
     }

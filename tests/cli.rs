@@ -1,0 +1,517 @@
+//! The `recell` binary on real files: the shipped speech recordings, the GENEA
+//! 2022 skeleton and GENEA-layout folders built here from them; and every kind
+//! of bad input, each of which must fail with a message that names the file
+//! and the place, a non-zero exit and no panic.
+
+use std::path::{Path, PathBuf};
+use std::process::{Command, Output};
+
+use recell::array::Matrix;
+use recell::motion::Motion;
+use recell::text::read_transcript;
+
+const BOBBY_WAV: &str = "tests/data/speech/bobby.wav";
+const BOBBY_WORDS: &str = "tests/data/speech/bobby_words.TextGrid";
+const MARY_WAV: &str = "tests/data/speech/mary.wav";
+const MARY_WORDS: &str = "tests/data/speech/mary.TextGrid";
+const GENEA_REST: &str = "../shared/reference/genea2022-rest.bvh";
+
+fn recell(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_recell"))
+        .args(args)
+        .output()
+        .expect("the recell binary runs")
+}
+
+fn stderr(output: &Output) -> String {
+    String::from_utf8_lossy(&output.stderr).into_owned()
+}
+
+/// Runs recell expecting failure; returns its message.
+fn failure(args: &[&str]) -> String {
+    let output = recell(args);
+    let message = stderr(&output);
+    assert!(!output.status.success(), "expected failure for {args:?}");
+    assert!(
+        !message.contains("panicked"),
+        "panic for {args:?}: {message}"
+    );
+    assert!(message.starts_with("error: "), "{message}");
+    message
+}
+
+fn path_str(path: &Path) -> &str {
+    path.to_str().unwrap()
+}
+
+/// A GENEA transcript of a TextGrid's words.
+fn tsv_of(textgrid: &str) -> String {
+    read_transcript(Path::new(textgrid))
+        .unwrap()
+        .iter()
+        .map(|w| format!("{}\t{}\t{}\n", w.start, w.end, w.word))
+        .collect()
+}
+
+/// Motion on the GENEA skeleton: the rest pose with every rotation swaying.
+fn genea_motion(frames: usize) -> Motion {
+    let rest = Motion::read(Path::new(GENEA_REST)).unwrap();
+    let width = rest.skeleton.channel_count();
+    let mut values = Vec::with_capacity(frames * width);
+    for frame in 0..frames {
+        for (column, &value) in rest.frame(0).iter().enumerate() {
+            let is_rotation = column % 6 >= 3;
+            let sway = (frame as f64 * 0.2 + column as f64).sin() * 10.0;
+            values.push(if is_rotation { value + sway } else { value });
+        }
+    }
+    Motion::new(rest.skeleton, rest.frame_time, values)
+}
+
+struct Clip<'a> {
+    split: &'a str,
+    name: &'a str,
+    wav: &'a str,
+    words: &'a str,
+    motion_frames: usize,
+}
+
+fn genea_folder(root: &Path, clips: &[Clip]) {
+    for clip in clips {
+        let split = root.join(clip.split);
+        for kind in ["wav", "tsv", "bvh"] {
+            std::fs::create_dir_all(split.join(kind)).unwrap();
+        }
+        std::fs::copy(
+            clip.wav,
+            split.join("wav").join(format!("{}.wav", clip.name)),
+        )
+        .unwrap();
+        std::fs::write(
+            split.join("tsv").join(format!("{}.tsv", clip.name)),
+            tsv_of(clip.words),
+        )
+        .unwrap();
+        genea_motion(clip.motion_frames)
+            .write(&split.join("bvh").join(format!("{}.bvh", clip.name)))
+            .unwrap();
+    }
+}
+
+fn standard_clips() -> [Clip<'static>; 2] {
+    [
+        Clip {
+            split: "trn",
+            name: "trn_bobby",
+            wav: BOBBY_WAV,
+            words: BOBBY_WORDS,
+            motion_frames: 36,
+        },
+        Clip {
+            split: "val",
+            name: "val_mary",
+            wav: MARY_WAV,
+            words: MARY_WORDS,
+            motion_frames: 50,
+        },
+    ]
+}
+
+#[test]
+fn features_of_real_speech_with_a_textgrid() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("bobby.npy");
+    let output = recell(&[
+        "features",
+        BOBBY_WAV,
+        "--words",
+        BOBBY_WORDS,
+        "-o",
+        path_str(&out),
+    ]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let m = Matrix::read_npy(&out).unwrap();
+    // 57342 samples at 48 kHz: 35 whole thirtieths of a second.
+    assert_eq!((m.rows(), m.cols()), (35, 66));
+    let text_frames = (0..m.rows())
+        .filter(|&r| m.row(r)[26..].contains(&1.0))
+        .count();
+    // The words cover 0.065 s to 1.117 s: frames 1 to 32.
+    assert_eq!(text_frames, 32);
+    assert!(stderr(&output).contains("35 frames x 66 features"));
+}
+
+#[test]
+fn features_with_a_tsv_equal_features_with_the_same_words_as_textgrid() {
+    let dir = tempfile::tempdir().unwrap();
+    let tsv = dir.path().join("mary.tsv");
+    std::fs::write(&tsv, tsv_of(MARY_WORDS)).unwrap();
+    let (a, b) = (dir.path().join("a.npy"), dir.path().join("b.npy"));
+    assert!(
+        recell(&[
+            "features",
+            MARY_WAV,
+            "--words",
+            path_str(&tsv),
+            "-o",
+            path_str(&a)
+        ])
+        .status
+        .success()
+    );
+    assert!(
+        recell(&[
+            "features",
+            MARY_WAV,
+            "--words",
+            MARY_WORDS,
+            "-o",
+            path_str(&b)
+        ])
+        .status
+        .success()
+    );
+    assert_eq!(Matrix::read_npy(&a).unwrap(), Matrix::read_npy(&b).unwrap());
+}
+
+#[test]
+fn features_without_words_have_empty_text_columns() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("mary.npy");
+    assert!(
+        recell(&["features", MARY_WAV, "-o", path_str(&out)])
+            .status
+            .success()
+    );
+    let m = Matrix::read_npy(&out).unwrap();
+    assert_eq!(m.rows(), 89745 * 30 / 48000);
+    assert!((0..m.rows()).all(|r| m.row(r)[26..].iter().all(|&x| x == 0.0)));
+    assert!((0..m.rows()).any(|r| m.row(r)[1] != 0.0));
+}
+
+#[test]
+fn dataset_converts_a_genea_folder() {
+    let dir = tempfile::tempdir().unwrap();
+    let (genea, out) = (dir.path().join("genea"), dir.path().join("arrays"));
+    genea_folder(&genea, &standard_clips());
+    let output = recell(&["dataset", path_str(&genea), "-o", path_str(&out)]);
+    let log = stderr(&output);
+    assert!(output.status.success(), "{log}");
+    assert!(
+        log.contains("[1/2] trn/trn_bobby: 1.2 s, 35 frames"),
+        "{log}"
+    );
+    // mary: 56 audio frames against 50 motion frames is reported.
+    assert!(
+        log.contains("warning: val/val_mary: audio has 56 frames and motion 50; both cut to 50"),
+        "{log}"
+    );
+
+    let manifest: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap()).unwrap();
+    assert_eq!(manifest["format"], "recell.dataset.v1");
+    assert_eq!(manifest["skeleton"]["joints"].as_array().unwrap().len(), 83);
+    let channels = manifest["pose_channels"].as_array().unwrap();
+    assert_eq!(channels.len(), 3 + 83 * 3);
+    // The vocabulary is built on trn/ only: "bobby ripped the ledger".
+    let symbols: Vec<&str> = manifest["vocabulary"]["symbols"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .map(|s| s.as_str().unwrap())
+        .collect();
+    assert_eq!(
+        symbols,
+        [
+            "<pad>", "<unk>", "b", "d", "e", "g", "h", "i", "l", "o", "p", "r", "t", "y"
+        ]
+    );
+    assert_eq!(manifest["speech_columns"]["text"], 13);
+
+    let clips = manifest["clips"].as_array().unwrap();
+    for (clip, frames) in clips.iter().zip([35, 50]) {
+        assert_eq!(clip["frames"], frames);
+        let speech = Matrix::read_npy(&out.join(clip["speech"].as_str().unwrap())).unwrap();
+        let pose = Matrix::read_npy(&out.join(clip["pose"].as_str().unwrap())).unwrap();
+        assert_eq!((speech.rows(), speech.cols()), (frames, 26 + 13));
+        assert_eq!((pose.rows(), pose.cols()), (frames, channels.len()));
+        // The root position columns hold body_world's position channels (zero here)...
+        assert!(pose.column(0).all(|x| x == 0.0));
+        // ...and the pelvis rotation follows the BVH, frame by frame.
+        let motion = genea_motion(frames);
+        let pelvis = motion.skeleton.joint_index("b_root").unwrap();
+        for frame in [0, frames - 1] {
+            let rotation =
+                motion.skeleton.joints()[pelvis].local_rotation(&motion.frame(frame)[6..12]);
+            let rotvec = recell::motion::rotation::matrix_to_rotvec(&rotation);
+            let column = 3 + 3 * pelvis;
+            for axis in 0..3 {
+                assert!((pose.row(frame)[column + axis] as f64 - rotvec[axis]).abs() < 1e-5);
+            }
+        }
+    }
+    assert!(Matrix::read_npy(&out.join("val/val_mary.speech.npy")).is_ok());
+    assert!(out.join("vocab.json").is_file());
+}
+
+#[test]
+fn dataset_vocabulary_feeds_features() {
+    let dir = tempfile::tempdir().unwrap();
+    let (genea, out) = (dir.path().join("genea"), dir.path().join("arrays"));
+    genea_folder(&genea, &standard_clips());
+    assert!(
+        recell(&["dataset", path_str(&genea), "-o", path_str(&out), "--quiet"])
+            .status
+            .success()
+    );
+    let features = dir.path().join("f.npy");
+    let vocab = out.join("vocab.json");
+    let output = recell(&[
+        "features",
+        BOBBY_WAV,
+        "--words",
+        BOBBY_WORDS,
+        "--vocab",
+        path_str(&vocab),
+        "-o",
+        path_str(&features),
+    ]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    // Same vocabulary, same recording: the arrays agree with the dataset's.
+    assert_eq!(
+        Matrix::read_npy(&features).unwrap(),
+        Matrix::read_npy(&out.join("trn/trn_bobby.speech.npy")).unwrap()
+    );
+}
+
+#[test]
+fn bvh_info_describes_the_genea_skeleton() {
+    let output = recell(&["bvh-info", GENEA_REST]);
+    let text = String::from_utf8(output.stdout).unwrap();
+    assert!(output.status.success());
+    for expected in [
+        "joints: 83",
+        "channels: 498",
+        "frames: 1",
+        "(30.000 fps)",
+        "duration: 0.033 s",
+        "      b_spine0: Xposition",
+    ] {
+        assert!(text.contains(expected), "missing {expected:?} in\n{text}");
+    }
+}
+
+#[test]
+fn help_explains_every_flag() {
+    let text = String::from_utf8(recell(&["features", "--help"]).stdout).unwrap();
+    for flag in ["--words", "--vocab", "--output", "TextGrid", "RECELL_VOCAB"] {
+        assert!(text.contains(flag), "{flag} missing from\n{text}");
+    }
+    let text = String::from_utf8(recell(&["dataset", "--help"]).stdout).unwrap();
+    assert!(
+        text.contains("--quiet") && text.contains("manifest.json"),
+        "{text}"
+    );
+}
+
+// ---- bad input ----
+
+fn write(dir: &Path, name: &str, contents: &[u8]) -> PathBuf {
+    let path = dir.join(name);
+    std::fs::write(&path, contents).unwrap();
+    path
+}
+
+const SMALL_BVH: &str = "HIERARCHY\nROOT hips\n{\n\tOFFSET 0 0 0\n\tCHANNELS 6 Xposition Yposition Zposition Zrotation Xrotation Yrotation\n\tJOINT head\n\t{\n\t\tOFFSET 0 10 0\n\t\tCHANNELS 3 Zrotation Xrotation Yrotation\n\t\tEnd Site\n\t\t{\n\t\t\tOFFSET 0 5 0\n\t\t}\n\t}\n}\nMOTION\nFrames: 2\nFrame Time: 0.0333333\n0 90 0 1 2 3 4 5 6\n0 90 0 1 2 3 4 5 6\n";
+
+#[test]
+fn malformed_bvh_files_are_reported_with_file_and_line() {
+    let dir = tempfile::tempdir().unwrap();
+    let cases = [
+        (
+            "brace.bvh",
+            SMALL_BVH.replacen("\t}\n}\n", "\t}\n", 1),
+            ":14: the hierarchy ends where '}' closing joint 'hips' (opened on line 3) was expected",
+        ),
+        (
+            "channels.bvh",
+            SMALL_BVH.replace("CHANNELS 3", "CHANNELS 4"),
+            ":10: joint 'head' declares 4 channels but lists 3",
+        ),
+        (
+            "short.bvh",
+            SMALL_BVH.replacen("4 5 6\n", "4 5\n", 1),
+            ":19: frame 0 has 8 values but the hierarchy has 9 channels",
+        ),
+        (
+            "number.bvh",
+            SMALL_BVH.replacen("0 90 0 1", "0 ninety 0 1", 1),
+            ":19: frame 0, value 2: 'ninety' is not a number",
+        ),
+        (
+            "truncated.bvh",
+            SMALL_BVH[..SMALL_BVH.len() - 20].to_string(),
+            "declares 2 frames but the file holds 1 (is it truncated?)",
+        ),
+        ("cut.bvh", SMALL_BVH[..60].to_string(), "no MOTION section"),
+    ];
+    for (name, text, expected) in cases {
+        let path = write(dir.path(), name, text.as_bytes());
+        let message = failure(&["bvh-info", path_str(&path)]);
+        assert!(
+            message.contains(name) && message.contains(expected),
+            "{name}: {message}"
+        );
+    }
+}
+
+/// A WAV header for `format_tag` with no samples after it.
+fn wav_header(format_tag: u16, bits: u16, data_bytes: u32) -> Vec<u8> {
+    let mut bytes = Vec::new();
+    bytes.extend_from_slice(b"RIFF");
+    bytes.extend_from_slice(&(36 + data_bytes).to_le_bytes());
+    bytes.extend_from_slice(b"WAVEfmt ");
+    bytes.extend_from_slice(&16u32.to_le_bytes());
+    bytes.extend_from_slice(&format_tag.to_le_bytes());
+    bytes.extend_from_slice(&1u16.to_le_bytes());
+    bytes.extend_from_slice(&16000u32.to_le_bytes());
+    bytes.extend_from_slice(&(16000 * bits as u32 / 8).to_le_bytes());
+    bytes.extend_from_slice(&(bits / 8).to_le_bytes());
+    bytes.extend_from_slice(&bits.to_le_bytes());
+    bytes.extend_from_slice(b"data");
+    bytes.extend_from_slice(&data_bytes.to_le_bytes());
+    bytes
+}
+
+#[test]
+fn bad_wav_files_are_reported() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.npy");
+    let mut alaw = wav_header(6, 8, 4);
+    alaw.extend_from_slice(&[1, 2, 3, 4]);
+    let mut double = wav_header(3, 64, 8);
+    double.extend_from_slice(&0.5f64.to_le_bytes());
+    let cases = [
+        ("alaw.wav", alaw, "cannot read this WAV file"),
+        ("double.wav", double, "bits per sample is not 32"),
+        (
+            "empty.wav",
+            wav_header(1, 16, 0),
+            "the file holds no audio samples",
+        ),
+        (
+            "garbage.wav",
+            b"this is not audio at all".to_vec(),
+            "cannot read this WAV file",
+        ),
+    ];
+    for (name, bytes, expected) in cases {
+        let path = write(dir.path(), name, &bytes);
+        let message = failure(&["features", path_str(&path), "-o", path_str(&out)]);
+        assert!(
+            message.contains(name) && message.contains(expected),
+            "{name}: {message}"
+        );
+    }
+    assert!(!out.exists(), "no output is written for bad input");
+}
+
+#[test]
+fn bad_transcripts_are_reported_with_line_and_value() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("out.npy");
+    let cases = [
+        (
+            "words.tsv",
+            "0.1\t0.4\tbobby\n0.4\tlater\tripped\n",
+            "words.tsv:2: end time 'later' is not a number",
+        ),
+        (
+            "reversed.tsv",
+            "0.5\t0.2\tbobby\n",
+            "reversed.tsv:1: end time 0.2 is before start time 0.5",
+        ),
+        ("words.txt", "0.1\t0.2\thi\n", "unknown transcript format"),
+    ];
+    for (name, text, expected) in cases {
+        let path = write(dir.path(), name, text.as_bytes());
+        let message = failure(&[
+            "features",
+            BOBBY_WAV,
+            "--words",
+            path_str(&path),
+            "-o",
+            path_str(&out),
+        ]);
+        assert!(message.contains(expected), "{name}: {message}");
+    }
+    let vocab = write(
+        dir.path(),
+        "vocab.json",
+        b"{\"format\": \"recell.vocab.v1\",\n \"symbols\": [\"<pad>\"]}",
+    );
+    let message = failure(&[
+        "features",
+        BOBBY_WAV,
+        "--vocab",
+        path_str(&vocab),
+        "-o",
+        path_str(&out),
+    ]);
+    assert!(
+        message.contains("vocab.json") && message.contains("must start with"),
+        "{message}"
+    );
+}
+
+#[test]
+fn a_clip_missing_a_file_is_named_before_any_work() {
+    let dir = tempfile::tempdir().unwrap();
+    let (genea, out) = (dir.path().join("genea"), dir.path().join("arrays"));
+    genea_folder(&genea, &standard_clips());
+    std::fs::remove_file(genea.join("val/tsv/val_mary.tsv")).unwrap();
+    let message = failure(&["dataset", path_str(&genea), "-o", path_str(&out)]);
+    assert!(
+        message.contains("clip 'val/val_mary' is missing val/tsv/val_mary.tsv"),
+        "{message}"
+    );
+    assert!(!out.exists(), "nothing is written when the layout is wrong");
+
+    std::fs::remove_dir_all(genea.join("trn")).unwrap();
+    let message = failure(&["dataset", path_str(&genea), "-o", path_str(&out)]);
+    assert!(message.contains("there is no trn/ folder"), "{message}");
+}
+
+#[test]
+fn a_bad_clip_inside_a_dataset_names_its_file() {
+    let dir = tempfile::tempdir().unwrap();
+    let (genea, out) = (dir.path().join("genea"), dir.path().join("arrays"));
+    genea_folder(&genea, &standard_clips());
+    write(
+        &genea.join("val/tsv"),
+        "val_mary.tsv",
+        b"0.1\t0.3\tmary\n0.3\t0.2\trolled\n",
+    );
+    let message = failure(&["dataset", path_str(&genea), "-o", path_str(&out)]);
+    assert!(
+        message.contains("val_mary.tsv:2: end time 0.2 is before start time 0.3"),
+        "{message}"
+    );
+}
+
+#[test]
+fn unwritable_outputs_are_named() {
+    let dir = tempfile::tempdir().unwrap();
+    let blocker = write(dir.path(), "a-file", b"");
+    let inside_file = blocker.join("out.npy");
+    let message = failure(&["features", BOBBY_WAV, "-o", path_str(&inside_file)]);
+    assert!(message.contains(path_str(&inside_file)), "{message}");
+
+    let genea = dir.path().join("genea");
+    genea_folder(&genea, &standard_clips());
+    let message = failure(&["dataset", path_str(&genea), "-o", path_str(&blocker)]);
+    assert!(
+        message.contains(path_str(&blocker.join("trn"))),
+        "{message}"
+    );
+}
