@@ -70,17 +70,13 @@ impl Vocabulary {
     }
 
     /// All symbols, PAD and UNK included.
-    pub fn len(&self) -> usize {
+    pub fn symbol_count(&self) -> usize {
         self.characters.len() + 2
-    }
-
-    pub fn is_empty(&self) -> bool {
-        false
     }
 
     /// Columns of the one-hot matrix: one per symbol but PAD.
     pub fn one_hot_width(&self) -> usize {
-        self.len() - 1
+        self.symbol_count() - 1
     }
 
     /// The symbol of an already lower-cased character.
@@ -524,7 +520,7 @@ impl SymbolSpan {
 }
 
 /// The per-frame symbols of a transcript; words may be added in any order.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct SymbolTrack {
     fps: f64,
     spans: Vec<SymbolSpan>,
@@ -694,6 +690,23 @@ mod tests {
         assert_eq!(err.line, 21);
         let err = parse_textgrid(&text[..text.len() / 2]).unwrap_err();
         assert!(err.message.contains("the file ends"), "{err}");
+    }
+
+    #[test]
+    fn a_late_word_changes_only_the_frames_it_covers() {
+        let vocab = Vocabulary::default_english();
+        let early = word("hello", 0.0, 0.5);
+        let late = word("there", 1.0, 1.5);
+        let mut all_at_once = SymbolTrack::new(30.0);
+        all_at_once.add(&early, &vocab).unwrap();
+        all_at_once.add(&late, &vocab).unwrap();
+        let mut streamed = SymbolTrack::new(30.0);
+        streamed.add(&early, &vocab).unwrap();
+        let before_late_word = streamed.symbols(0..30);
+        streamed.add(&late, &vocab).unwrap();
+        assert_eq!(before_late_word, all_at_once.symbols(0..30));
+        assert_eq!(streamed.symbols(30..60), all_at_once.symbols(30..60));
+        assert!(streamed.symbols(30..45).iter().all(|&s| s != PAD));
     }
 
     proptest! {

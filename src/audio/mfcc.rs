@@ -186,10 +186,6 @@ impl MfccStream {
         }
     }
 
-    pub fn coefficients(&self) -> usize {
-        self.plan.config.n_mfcc
-    }
-
     /// Appends `n_mfcc` values to `out` for every frame that `samples` completes.
     pub fn push(&mut self, samples: &[f32], out: &mut Vec<f32>) {
         let MfccConfig {

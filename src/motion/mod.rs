@@ -26,3 +26,18 @@ pub fn load_skeleton(path: &Path) -> Result<Skeleton, FileError> {
         Motion::read(path).map(|m| m.skeleton)
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn skeleton_loads_from_json_or_bvh_alike() {
+        let from_json =
+            load_skeleton(Path::new("../shared/reference/genea2022-skeleton.json")).unwrap();
+        let from_bvh = load_skeleton(Path::new("../shared/reference/genea2022-rest.bvh")).unwrap();
+        assert!(from_json.same_hierarchy(&from_bvh));
+        let err = load_skeleton(Path::new("no-such-skeleton.json")).unwrap_err();
+        assert!(err.to_string().contains("no-such-skeleton.json"), "{err}");
+    }
+}

@@ -134,14 +134,6 @@ pub fn continuous_rotvec(v: DVec3, previous: DVec3) -> DVec3 {
     axis * (angle + TAU * turns)
 }
 
-pub fn degrees_to_radians(angles: [f64; 3]) -> [f64; 3] {
-    angles.map(f64::to_radians)
-}
-
-pub fn radians_to_degrees(angles: [f64; 3]) -> [f64; 3] {
-    angles.map(f64::to_degrees)
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -239,6 +231,17 @@ mod tests {
             let via_euler = order.to_matrix(order.from_matrix(&m));
             prop_assert!(max_abs_diff(&m, &via_rotvec) < 1e-9);
             prop_assert!(max_abs_diff(&m, &via_euler) < 1e-9);
+        }
+
+        #[test]
+        fn quaternions_and_rotation_vectors_round_trip(
+            x in -3.0..3.0f64, y in -3.0..3.0f64, z in -3.0..3.0f64,
+        ) {
+            let v = DVec3::new(x, y, z);
+            // Canonical vectors (angle at most π) come back unchanged.
+            let v = if v.length() > PI { v * (PI - 1e-6) / v.length() } else { v };
+            let back = quat_to_rotvec(rotvec_to_quat(v));
+            prop_assert!((back - v).length() < 1e-9, "{v} -> {back}");
         }
 
         #[test]

@@ -74,12 +74,6 @@ impl Joint {
         })
     }
 
-    pub fn has_position_channels(&self) -> bool {
-        self.channels
-            .iter()
-            .any(|c| matches!(c, Channel::Position(_)))
-    }
-
     /// The local rotation given this joint's channel values (degrees for
     /// rotations): the product of the rotation channels in channel order.
     pub fn local_rotation(&self, values: &[f64]) -> DMat3 {
