@@ -7,10 +7,13 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::{Parser, Subcommand};
 
+use crate::array::Matrix;
 use crate::audio::{MfccConfig, read_wav};
 use crate::dataset::{self, Progress};
+use crate::error::FileError;
 use crate::features::SpeechFeatures;
-use crate::motion::Motion;
+use crate::motion::kinematics::joint_positions;
+use crate::motion::{Motion, load_skeleton};
 use crate::text::{Vocabulary, WordSpan, read_transcript};
 
 #[derive(Debug, Parser)]
@@ -65,6 +68,34 @@ pub enum Command {
         /// The BVH file.
         file: PathBuf,
     },
+    /// Write a BVH file from channel values: a float32/float64 .npy of shape
+    /// (frames, channels) in the skeleton's MOTION column order (centimetres
+    /// and degrees, as BVH holds them).
+    BvhWrite {
+        /// The skeleton: a skeleton .json (as ../shared/reference/genea2022-skeleton.json)
+        /// or any BVH file whose hierarchy to use.
+        #[arg(long)]
+        skeleton: PathBuf,
+        /// The channel values.
+        #[arg(long)]
+        channels: PathBuf,
+        /// Frames per second of the motion.
+        #[arg(long, default_value_t = 30.0)]
+        fps: f64,
+        /// Where to write the BVH file.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
+    /// Compute world joint positions of every frame of a BVH file (forward
+    /// kinematics) and write them as a float32 .npy of shape (frames, 3 x joints):
+    /// x, y, z of each joint in the file's joint order, in the file's units.
+    Positions {
+        /// The BVH file.
+        file: PathBuf,
+        /// Where to write the .npy file.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
 }
 
 pub fn run(cli: Cli) -> anyhow::Result<()> {
@@ -81,6 +112,13 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             quiet,
         } => convert_dataset(&genea_dir, &output, quiet),
         Command::BvhInfo { file } => bvh_info(&file),
+        Command::BvhWrite {
+            skeleton,
+            channels,
+            fps,
+            output,
+        } => bvh_write(&skeleton, &channels, fps, &output),
+        Command::Positions { file, output } => positions(&file, &output),
     }
 }
 
@@ -203,6 +241,53 @@ fn describe_motion(file: &Path, motion: &Motion) -> String {
         );
     }
     text
+}
+
+fn bvh_write(skeleton: &Path, channels: &Path, fps: f64, output: &Path) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        fps.is_finite() && fps > 0.0,
+        "--fps must be a positive number, not {fps}"
+    );
+    let skeleton = load_skeleton(skeleton)?;
+    let values = Matrix::read_npy(channels)?;
+    let expected = skeleton.channel_count();
+    if values.cols() != expected {
+        let message = format!(
+            "has {} columns but the skeleton has {expected} channels",
+            values.cols()
+        );
+        return Err(FileError::invalid(channels, message).into());
+    }
+    if let Some(index) = values.as_slice().iter().position(|v| !v.is_finite()) {
+        let (row, col) = (index / expected, index % expected);
+        return Err(FileError::invalid(
+            channels,
+            format!("value at frame {row}, channel {col} is not a finite number"),
+        )
+        .into());
+    }
+    let frames = values.rows();
+    let motion = Motion::new(
+        skeleton,
+        1.0 / fps,
+        values.as_slice().iter().map(|&v| f64::from(v)).collect(),
+    );
+    motion.write(output)?;
+    eprintln!("{frames} frames at {fps} fps -> {}", output.display());
+    Ok(())
+}
+
+fn positions(file: &Path, output: &Path) -> anyhow::Result<()> {
+    let motion = Motion::read(file)?;
+    let joints = motion.skeleton.joints().len();
+    let mut data = Vec::with_capacity(motion.frame_count() * joints * 3);
+    for frame in 0..motion.frame_count() {
+        for position in joint_positions(&motion.skeleton, motion.frame(frame)) {
+            data.extend(position.to_array().map(|x| x as f32));
+        }
+    }
+    Matrix::from_vec(motion.frame_count(), joints * 3, data).write_npy(output)?;
+    Ok(())
 }
 
 /// Writes to standard output; a reader that went away (`| head`) is not an error.

@@ -302,6 +302,68 @@ fn bvh_info_describes_the_genea_skeleton() {
 }
 
 #[test]
+fn bvh_write_and_positions_round_trip_through_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let skeleton = "../shared/reference/genea2022-skeleton.json";
+    let motion = genea_motion(5);
+    let rows: Vec<f32> = (0..5)
+        .flat_map(|f| motion.frame(f).iter().map(|&v| v as f32))
+        .collect();
+    let channels = dir.path().join("channels.npy");
+    Matrix::from_vec(5, 498, rows).write_npy(&channels).unwrap();
+    let bvh = dir.path().join("out.bvh");
+    let output = recell(&[
+        "bvh-write",
+        "--skeleton",
+        skeleton,
+        "--channels",
+        path_str(&channels),
+        "-o",
+        path_str(&bvh),
+    ]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let written = Motion::read(&bvh).unwrap();
+    assert_eq!(written.frame_count(), 5);
+    assert!((written.fps() - 30.0).abs() < 1e-9);
+    for f in 0..5 {
+        for (a, b) in written.frame(f).iter().zip(motion.frame(f)) {
+            assert!((a - b).abs() < 1e-4, "{a} vs {b}");
+        }
+    }
+
+    let positions = dir.path().join("positions.npy");
+    let output = recell(&["positions", path_str(&bvh), "-o", path_str(&positions)]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let p = Matrix::read_npy(&positions).unwrap();
+    assert_eq!((p.rows(), p.cols()), (5, 83 * 3));
+    let expected = recell::motion::kinematics::joint_positions(&written.skeleton, written.frame(4));
+    for (joint, position) in expected.iter().enumerate() {
+        for axis in 0..3 {
+            assert!((p.row(4)[3 * joint + axis] as f64 - position[axis]).abs() < 1e-3);
+        }
+    }
+    // The pelvis sits 93.2 cm from the world root, however that is turned.
+    let pelvis = &p.row(0)[3..6];
+    assert!((pelvis.iter().map(|x| x * x).sum::<f32>().sqrt() - 93.2).abs() < 1e-4);
+
+    let wrong = dir.path().join("wrong.npy");
+    Matrix::zeros(2, 497).write_npy(&wrong).unwrap();
+    let message = failure(&[
+        "bvh-write",
+        "--skeleton",
+        skeleton,
+        "--channels",
+        path_str(&wrong),
+        "-o",
+        path_str(&bvh),
+    ]);
+    assert!(
+        message.contains("wrong.npy: has 497 columns but the skeleton has 498 channels"),
+        "{message}"
+    );
+}
+
+#[test]
 fn help_explains_every_flag() {
     let text = String::from_utf8(recell(&["features", "--help"]).stdout).unwrap();
     for flag in ["--words", "--vocab", "--output", "TextGrid", "RECELL_VOCAB"] {
