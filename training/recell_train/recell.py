@@ -1,0 +1,54 @@
+"""The `recell` binary, which owns every data format: training calls it to
+turn GENEA folders into arrays, to write BVH files and to compute joint
+positions, so that Python never parses or writes those formats itself."""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+PROJECT_ROOT = Path(__file__).resolve().parents[2]
+
+
+class RecellError(RuntimeError):
+    pass
+
+
+def binary() -> Path:
+    """$RECELL_BIN, else the project's release or debug build, else `recell` on PATH."""
+    candidates = [os.environ.get("RECELL_BIN")]
+    candidates += [str(PROJECT_ROOT / "target" / kind / "recell") for kind in ("release", "debug")]
+    candidates.append(shutil.which("recell"))
+    for candidate in candidates:
+        if candidate and Path(candidate).is_file():
+            return Path(candidate)
+    raise RecellError("no recell binary: run `cargo build --release` in the project root or set RECELL_BIN")
+
+
+def run(*args: str | Path) -> str:
+    """Runs recell; its error message becomes the exception's."""
+    result = subprocess.run([str(binary()), *map(str, args)], capture_output=True, text=True)
+    if result.returncode != 0:
+        raise RecellError(result.stderr.strip() or f"recell {args[0]} failed with status {result.returncode}")
+    return result.stdout
+
+
+def write_bvh(channels: np.ndarray, skeleton: Path, output: Path, fps: float = 30.0) -> None:
+    with tempfile.TemporaryDirectory() as scratch:
+        values = Path(scratch) / "channels.npy"
+        np.save(values, np.ascontiguousarray(channels, dtype=np.float32))
+        run("bvh-write", "--skeleton", skeleton, "--channels", values, "--fps", str(fps), "-o", output)
+
+
+def joint_positions(bvh: Path) -> np.ndarray:
+    """World positions of every joint, shape (frames, joints, 3)."""
+    with tempfile.TemporaryDirectory() as scratch:
+        out = Path(scratch) / "positions.npy"
+        run("positions", bvh, "-o", out)
+        positions = np.load(out)
+    return positions.reshape(positions.shape[0], -1, 3)

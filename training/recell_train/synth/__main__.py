@@ -1,0 +1,72 @@
+"""python -m recell_train.synth: write a synthetic corpus in the GENEA 2022
+layout (trn/ and val/, each with wav/, tsv/ and bvh/) plus corpus.json, which
+records how every clip was made. Deterministic for a given --seed."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from recell_train import recell
+
+from .corpus import ClipPlan
+from .writer import init_worker, write_clip
+
+DEFAULT_SKELETON = recell.PROJECT_ROOT.parent / "shared" / "reference" / "genea2022-skeleton.json"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m recell_train.synth", description=__doc__)
+    parser.add_argument("--out", type=Path, required=True, help="corpus folder to create")
+    parser.add_argument("--hours", type=float, default=4.0, help="approximate total audio, trn and val together")
+    parser.add_argument("--seed", type=int, default=2022)
+    parser.add_argument("--val-fraction", type=float, default=0.1, help="share of clips in val/")
+    parser.add_argument("--clip-seconds", type=float, nargs=2, default=(40.0, 80.0), metavar=("MIN", "MAX"))
+    parser.add_argument("--jobs", type=int, default=2, help="worker processes")
+    parser.add_argument("--skeleton", type=Path, default=DEFAULT_SKELETON, help="GENEA skeleton JSON")
+    args = parser.parse_args(argv)
+    if not args.skeleton.is_file():
+        sys.exit(f"error: no skeleton at {args.skeleton} (give --skeleton)")
+    if args.hours <= 0 or not 0 <= args.val_fraction < 1 or not 0 < args.clip_seconds[0] <= args.clip_seconds[1]:
+        sys.exit("error: need --hours > 0, 0 <= --val-fraction < 1 and 0 < MIN <= MAX for --clip-seconds")
+
+    clips = max(2, round(args.hours * 3600 / np.mean(args.clip_seconds)))
+    val = max(1, round(clips * args.val_fraction)) if args.val_fraction > 0 else 0
+    jobs = [(args.out, "trn", f"trn_synth_{i:04d}", args.seed, i) for i in range(clips - val)]
+    jobs += [(args.out, "val", f"val_synth_{i:04d}", args.seed, i) for i in range(val)]
+    for split in ("trn", "val") if val else ("trn",):
+        for kind in ("wav", "tsv", "bvh"):
+            (args.out / split / kind).mkdir(parents=True, exist_ok=True)
+    recell.binary()  # fail before any work if the binary is missing
+
+    plan = ClipPlan(clip_seconds=tuple(args.clip_seconds))
+    started = time.time()
+    context = multiprocessing.get_context("spawn")
+    with context.Pool(args.jobs, init_worker, (str(args.skeleton), plan)) as pool:
+        records = list(tqdm(pool.imap(write_clip, jobs), total=len(jobs), unit="clip", desc="synth"))
+    summary = {
+        "seed": args.seed,
+        "clips": len(records),
+        "hours": round(sum(r["seconds"] for r in records) / 3600, 3),
+        "speaker_speech_hours": round(sum(r["speaker_speech_seconds"] for r in records) / 3600, 3),
+        "partner_speech_hours": round(sum(r["partner_speech_seconds"] for r in records) / 3600, 3),
+        "generation_seconds": round(time.time() - started, 1),
+        "clip_list": records,
+    }
+    (args.out / "corpus.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print(
+        f"{summary['clips']} clips, {summary['hours']} h of audio ({summary['speaker_speech_hours']} h of the "
+        f"speaker's words) in {args.out}, {summary['generation_seconds']} s",
+        file=sys.stderr,
+    )
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,144 @@
+"""One synthetic clip: a conversation timeline, its mixed audio, the target
+speaker's transcript and the motion that goes with it.
+
+A clip is the target speaker talking in turns of one to three sentences,
+with pauses and silences of varied length; in some clips a partner (another
+voice, quieter, never in the transcript) takes turns too, and the target
+speaker listens. Augmentation: level changes per sentence, background noise,
+band-limiting to 8 kHz.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from math import gcd
+
+import numpy as np
+from scipy.signal import butter, resample_poly, sosfiltfilt
+
+from .motion import FPS, Skeleton, SpokenWord, animate
+from .sentences import SentenceMaker
+from .tts import ESPEAK_VOICES, FESTIVAL_VOICES, FLITE_VOICES, Synthesizer, Voice
+
+SAMPLE_RATE = 44100  # as the GENEA 2022 recordings
+
+
+@dataclass
+class ClipPlan:
+    """Settings of the corpus that every clip follows."""
+
+    clip_seconds: tuple[float, float] = (40.0, 80.0)
+    partner_share: float = 0.5  # share of clips with a conversation partner
+    noise_share: float = 0.6
+    band_limit_share: float = 0.3
+
+
+@dataclass
+class Clip:
+    audio: np.ndarray  # float32 at SAMPLE_RATE
+    words: list[SpokenWord]  # the target speaker's, for the transcript
+    channels: np.ndarray  # BVH channel values, (frames, 498)
+    info: dict = field(default_factory=dict)
+
+    @property
+    def seconds(self) -> float:
+        return len(self.audio) / SAMPLE_RATE
+
+
+def draw_voice(rng: np.random.Generator, unlike: Voice | None = None) -> Voice:
+    while True:
+        engine = rng.choice(["espeak", "flite", "festival"], p=[0.4, 0.3, 0.3])
+        names = {"espeak": ESPEAK_VOICES, "flite": FLITE_VOICES, "festival": FESTIVAL_VOICES}[engine]
+        voice = Voice(
+            str(engine), str(rng.choice(names)), float(rng.uniform(0.8, 1.25)), float(rng.uniform(0.75, 1.35))
+        )
+        if unlike is None or voice.name != unlike.name:
+            return voice
+
+
+def to_rate(samples: np.ndarray, rate: int) -> np.ndarray:
+    if rate == SAMPLE_RATE:
+        return samples.astype(np.float64)
+    common = gcd(rate, SAMPLE_RATE)
+    return resample_poly(samples.astype(np.float64), SAMPLE_RATE // common, rate // common)
+
+
+def rms(x: np.ndarray) -> float:
+    return float(np.sqrt(np.mean(x * x) + 1e-12))
+
+
+def noise(rng: np.random.Generator, length: int) -> np.ndarray:
+    """White, pink or brown noise of unit RMS."""
+    colour = rng.choice(["white", "pink", "brown"])
+    white = rng.standard_normal(length)
+    if colour == "white":
+        shaped = white
+    else:
+        spectrum = np.fft.rfft(white)
+        freqs = np.fft.rfftfreq(length, 1.0 / SAMPLE_RATE)
+        exponent = 0.5 if colour == "pink" else 1.0
+        spectrum[1:] /= freqs[1:] ** exponent
+        spectrum[0] = 0.0
+        shaped = np.fft.irfft(spectrum, length)
+    return shaped / rms(shaped)
+
+
+def loudness_per_frame(track: np.ndarray, frames: int) -> np.ndarray:
+    """0 (silent) to 1 (loud) per motion frame, from the speaker's own track."""
+    hop = SAMPLE_RATE // FPS
+    padded = np.pad(track, (0, max(0, frames * hop - len(track))))[: frames * hop]
+    level = np.sqrt(np.mean(padded.reshape(frames, hop) ** 2, axis=1) + 1e-12)
+    db = 20 * np.log10(level)
+    return np.clip((db + 45.0) / 30.0, 0.0, 1.0)
+
+
+def make_clip(rng: np.random.Generator, synth: Synthesizer, skeleton: Skeleton, plan: ClipPlan) -> Clip:
+    sentences = SentenceMaker(rng)
+    speaker = draw_voice(rng)
+    partner = draw_voice(rng, unlike=speaker) if rng.random() < plan.partner_share else None
+    target = rng.uniform(*plan.clip_seconds)
+    placed: list[tuple[float, np.ndarray, bool]] = []  # (start, samples at SAMPLE_RATE, is speaker)
+    speaker_words: list[SpokenWord] = []
+    partner_words: list[SpokenWord] = []
+    t = rng.uniform(0.3, 2.0)
+    while t < target:
+        speaker_turn = partner is None or rng.random() < 0.65
+        voice = speaker if speaker_turn else partner
+        for _ in range(rng.integers(1, 4 if speaker_turn else 3)):
+            utterance = synth.speak(sentences.sentence(), voice)
+            gain = 10 ** (rng.uniform(-6.0, 3.0) / 20) if speaker_turn else 10 ** (rng.uniform(-14.0, -4.0) / 20)
+            placed.append((t, gain * to_rate(utterance.samples, utterance.sample_rate), speaker_turn))
+            spoken = [SpokenWord(w.text, t + w.start, t + w.end) for w in utterance.words]
+            (speaker_words if speaker_turn else partner_words).extend(spoken)
+            t += utterance.duration + rng.uniform(0.1, 0.7)
+        t += rng.uniform(0.3, 1.5) if rng.random() < 0.7 else rng.uniform(2.0, 5.0)
+    seconds = t + rng.uniform(0.5, 1.5)
+    length = int(seconds * SAMPLE_RATE)
+    own, other = np.zeros(length), np.zeros(length)
+    for start, samples, is_speaker in placed:
+        at = int(start * SAMPLE_RATE)
+        track = own if is_speaker else other
+        end = min(length, at + len(samples))
+        track[at:end] += samples[: end - at]
+
+    level = 10 ** (rng.uniform(-22.0, -16.0) / 20) / rms(own[own != 0] if np.any(own) else own)
+    own, other = own * level, other * level
+    mix = own + other
+    info = {"speaker": speaker.label(), "partner": partner.label() if partner else None}
+    if rng.random() < plan.noise_share:
+        snr = rng.uniform(15.0, 40.0)
+        mix += noise(rng, length) * rms(own[own != 0]) * 10 ** (-snr / 20)
+        info["noise_snr_db"] = round(snr, 1)
+    if rng.random() < plan.band_limit_share:
+        mix = sosfiltfilt(butter(8, 8000, fs=SAMPLE_RATE, output="sos"), mix)
+        info["band_limited_hz"] = 8000
+    peak = np.max(np.abs(mix))
+    if peak > 0.99:
+        mix *= 0.99 / peak
+        own *= 0.99 / peak
+
+    frames = int(seconds * FPS)
+    channels = animate(skeleton, frames, speaker_words, loudness_per_frame(own, frames), partner_words, rng)
+    info["speaker_speech_seconds"] = round(sum(w.end - w.start for w in speaker_words), 2)
+    info["partner_speech_seconds"] = round(sum(w.end - w.start for w in partner_words), 2)
+    return Clip(mix.astype(np.float32), speaker_words, channels, info)

@@ -1,0 +1,117 @@
+"""The synthetic corpus: TTS word timings, the GENEA layout that `recell dataset`
+reads, determinism, and motion that is continuous, planted and follows the speech."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from recell_train import recell
+from recell_train.synth.__main__ import main as synth_main
+from recell_train.synth.corpus import ClipPlan, make_clip
+from recell_train.synth.motion import FPS, Skeleton
+from recell_train.synth.tts import Synthesizer, Voice
+
+SENTENCE = "Well, I think the old house was beautiful, and my friend painted the kitchen yesterday."
+
+
+@pytest.mark.parametrize(
+    "voice",
+    [Voice("espeak", "en-us+f3", 1.1, 1.2), Voice("flite", "slt", 0.9, 1.1), Voice("festival", "kal_diphone", 1.2)],
+    ids=lambda v: v.engine,
+)
+def test_engines_time_every_word(voice):
+    utterance = Synthesizer().speak(SENTENCE, voice)
+    assert len(utterance.words) == len(SENTENCE.split())
+    starts = [w.start for w in utterance.words]
+    assert starts == sorted(starts)
+    for word in utterance.words:
+        assert 0.0 <= word.start < word.end <= utterance.duration + 1e-3, word
+    # Words fill most of the utterance: the timings are not all bunched at the start.
+    assert utterance.words[-1].end > 0.7 * utterance.duration
+
+
+def test_corpus_has_the_genea_layout_and_converts(tiny_corpus, tmp_path):
+    summary = json.loads((tiny_corpus / "corpus.json").read_text())
+    for record in summary["clip_list"]:
+        for kind in ("wav", "tsv", "bvh"):
+            assert (tiny_corpus / record["split"] / kind / f"{record['name']}.{kind}").is_file()
+    assert {r["split"] for r in summary["clip_list"]} == {"trn", "val"}
+    recell.run("dataset", tiny_corpus, "-o", tmp_path / "arrays", "--quiet")
+    manifest = json.loads((tmp_path / "arrays" / "manifest.json").read_text())
+    assert len(manifest["clips"]) == summary["clips"]
+    for clip in manifest["clips"]:
+        # Audio and motion of a synthetic clip have the same length to the frame.
+        assert abs(clip["audio_frames"] - clip["motion_frames"]) <= 1
+
+
+def test_generation_is_deterministic(tiny_corpus, tmp_path, skeleton_path):
+    again = tmp_path / "again"
+    synth_main(
+        [
+            "--out",
+            str(again),
+            "--hours",
+            "0.012",
+            "--clip-seconds",
+            "12",
+            "16",
+            "--val-fraction",
+            "0.34",
+            "--jobs",
+            "1",
+            "--seed",
+            "7",
+            "--skeleton",
+            str(skeleton_path),
+        ]
+    )
+    for path in sorted((tiny_corpus / "trn").rglob("*.*")):
+        assert path.read_bytes() == (again / path.relative_to(tiny_corpus)).read_bytes(), path
+
+
+@pytest.fixture(scope="module")
+def clip(skeleton_path):
+    plan = ClipPlan(clip_seconds=(30.0, 30.0), partner_share=1.0)
+    return make_clip(np.random.default_rng(11), Synthesizer(), Skeleton.load(skeleton_path), plan)
+
+
+@pytest.fixture(scope="module")
+def positions(clip, skeleton_path, tmp_path_factory):
+    bvh = tmp_path_factory.mktemp("clip") / "clip.bvh"
+    recell.write_bvh(clip.channels, skeleton_path, bvh)
+    return recell.joint_positions(bvh)
+
+
+def joint(skeleton_path: Path, name: str) -> int:
+    return Skeleton.load(skeleton_path).index(name)
+
+
+def test_motion_is_continuous_and_feet_stay_planted(clip, positions, skeleton_path):
+    assert clip.channels.shape == (int(clip.seconds * FPS), 83 * 6)
+    step = np.linalg.norm(np.diff(positions, axis=0), axis=2) * FPS
+    wrists = [joint(skeleton_path, n) for n in ("b_l_wrist", "b_r_wrist")]
+    assert step[:, wrists].max() < 250.0, "wrists stay under 2.5 m/s"
+    assert step.max() < 350.0, "no joint, fingertips included, moves faster than 3.5 m/s"
+    rotations = clip.channels.reshape(len(clip.channels), 83, 6)[:, :, 3:]
+    assert np.abs(np.diff(rotations, axis=0)).max() * FPS < 360.0, "no joint turns faster than 360 degrees a second"
+    for foot in ("b_l_foot", "b_r_foot"):
+        path = positions[:, joint(skeleton_path, foot)]
+        assert np.ptp(path, axis=0).max() < 3.0, f"{foot} slides"
+
+
+def test_motion_follows_the_speech(clip, positions, skeleton_path):
+    """The hands move much more while the speaker talks than a second or more away from their words."""
+    speaking = np.zeros(len(positions), bool)
+    near_speech = np.zeros(len(positions), bool)
+    for word in clip.words:
+        speaking[int(word.start * FPS) : int(word.end * FPS) + 1] = True
+        near_speech[max(0, int((word.start - 1.0) * FPS)) : int((word.end + 1.0) * FPS) + 1] = True
+    hands = [joint(skeleton_path, n) for n in ("b_l_wrist", "b_r_wrist")]
+    speed = np.linalg.norm(np.diff(positions[:, hands], axis=0), axis=2).sum(axis=1) * FPS
+    far = ~near_speech[1:]
+    assert speaking.any() and far.any()
+    assert speed[speaking[1:]].mean() > 3.0 * speed[far].mean()
