@@ -25,7 +25,12 @@ DEFAULT_SKELETON = recell.PROJECT_ROOT.parent / "shared" / "reference" / "genea2
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m recell_train.synth", description=__doc__)
     parser.add_argument("--out", type=Path, required=True, help="corpus folder to create")
-    parser.add_argument("--hours", type=float, default=4.0, help="approximate total audio, trn and val together")
+    parser.add_argument(
+        "--hours",
+        type=float,
+        default=6.5,
+        help="approximate total audio, trn and val together (the default gives over 3 h of the speaker's words)",
+    )
     parser.add_argument("--seed", type=int, default=2022)
     parser.add_argument("--val-fraction", type=float, default=0.1, help="share of clips in val/")
     parser.add_argument("--clip-seconds", type=float, nargs=2, default=(40.0, 80.0), metavar=("MIN", "MAX"))
