@@ -13,7 +13,7 @@ from recell_train import recell
 from recell_train.synth.__main__ import main as synth_main
 from recell_train.synth.corpus import ClipPlan, make_clip
 from recell_train.synth.motion import FPS, Skeleton
-from recell_train.synth.tts import Synthesizer, Voice
+from recell_train.synth.tts import ESPEAK_VOICES, Synthesizer, Voice
 
 SENTENCE = "Well, I think the old house was beautiful, and my friend painted the kitchen yesterday."
 
@@ -115,3 +115,9 @@ def test_motion_follows_the_speech(clip, positions, skeleton_path):
     far = ~near_speech[1:]
     assert speaking.any() and far.any()
     assert speed[speaking[1:]].mean() > 3.0 * speed[far].mean()
+
+
+def test_every_listed_espeak_voice_exists():
+    espeak = Synthesizer()
+    for name in ESPEAK_VOICES:
+        espeak.speak("Hello.", Voice("espeak", name))

@@ -55,7 +55,7 @@ class Voice:
 
 ESPEAK_VOICES = [
     f"{base}+{variant}"
-    for base in ["en-us", "en-gb", "en-gb-scotland", "en-gb-x-rp", "en-029", "en-us-nyc"]
+    for base in ["en-us", "en", "en-gb-scotland", "en-gb-x-rp", "en-029", "en-us-nyc"]
     for variant in ["m1", "m2", "m3", "m4", "m7", "f1", "f2", "f3", "f4", "f5", "klatt", "klatt4", "Andy", "annie"]
 ]
 FLITE_VOICES = ["kal", "kal16", "awb", "rms", "slt"]
