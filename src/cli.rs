@@ -13,6 +13,7 @@ use crate::dataset::{self, Progress};
 use crate::error::FileError;
 use crate::features::SpeechFeatures;
 use crate::motion::kinematics::joint_positions;
+use crate::motion::pose::{frame_from_pose_features, pose_feature_count};
 use crate::motion::{Motion, load_skeleton};
 use crate::text::{Vocabulary, WordSpan, read_transcript};
 
@@ -68,17 +69,24 @@ pub enum Command {
         /// The BVH file.
         file: PathBuf,
     },
-    /// Write a BVH file from channel values: a float32/float64 .npy of shape
-    /// (frames, channels) in the skeleton's MOTION column order (centimetres
-    /// and degrees, as BVH holds them).
+    /// Write a BVH file from a float32/float64 .npy of frames: either raw
+    /// channel values or pose features as `recell dataset` writes them.
+    #[command(group = clap::ArgGroup::new("frames").required(true))]
     BvhWrite {
         /// The skeleton: a skeleton .json (as ../shared/reference/genea2022-skeleton.json)
         /// or any BVH file whose hierarchy to use.
         #[arg(long)]
         skeleton: PathBuf,
-        /// The channel values.
-        #[arg(long)]
-        channels: PathBuf,
+        /// Channel values, shape (frames, channels), in the skeleton's MOTION
+        /// column order (centimetres and degrees, as BVH holds them).
+        #[arg(long, group = "frames")]
+        channels: Option<PathBuf>,
+        /// Pose features, shape (frames, 3 + 3 x joints): the root position,
+        /// then a rotation vector (radians) per joint. Rotations become Euler
+        /// angles in each joint's channel order; other position channels take
+        /// the skeleton's offsets.
+        #[arg(long, group = "frames")]
+        pose_features: Option<PathBuf>,
         /// Frames per second of the motion.
         #[arg(long, default_value_t = 30.0)]
         fps: f64,
@@ -115,9 +123,17 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         Command::BvhWrite {
             skeleton,
             channels,
+            pose_features,
             fps,
             output,
-        } => bvh_write(&skeleton, &channels, fps, &output),
+        } => {
+            let frames = match (channels, pose_features) {
+                (Some(path), _) => FrameSource::Channels(path),
+                (None, Some(path)) => FrameSource::PoseFeatures(path),
+                (None, None) => unreachable!("clap requires one of --channels and --pose-features"),
+            };
+            bvh_write(&skeleton, &frames, fps, &output)
+        }
         Command::Positions { file, output } => positions(&file, &output),
     }
 }
@@ -243,37 +259,48 @@ fn describe_motion(file: &Path, motion: &Motion) -> String {
     text
 }
 
-fn bvh_write(skeleton: &Path, channels: &Path, fps: f64, output: &Path) -> anyhow::Result<()> {
+/// Where `recell bvh-write` takes its frames from.
+enum FrameSource {
+    Channels(PathBuf),
+    PoseFeatures(PathBuf),
+}
+
+fn bvh_write(skeleton: &Path, source: &FrameSource, fps: f64, output: &Path) -> anyhow::Result<()> {
     anyhow::ensure!(
         fps.is_finite() && fps > 0.0,
         "--fps must be a positive number, not {fps}"
     );
     let skeleton = load_skeleton(skeleton)?;
-    let values = Matrix::read_npy(channels)?;
-    let expected = skeleton.channel_count();
+    let (path, expected, what) = match source {
+        FrameSource::Channels(path) => (path, skeleton.channel_count(), "channels"),
+        FrameSource::PoseFeatures(path) => (path, pose_feature_count(&skeleton), "pose features"),
+    };
+    let values = Matrix::read_npy(path)?;
     if values.cols() != expected {
         let message = format!(
-            "has {} columns but the skeleton has {expected} channels",
+            "has {} columns but the skeleton has {expected} {what}",
             values.cols()
         );
-        return Err(FileError::invalid(channels, message).into());
+        return Err(FileError::invalid(path, message).into());
     }
     if let Some(index) = values.as_slice().iter().position(|v| !v.is_finite()) {
         let (row, col) = (index / expected, index % expected);
-        return Err(FileError::invalid(
-            channels,
-            format!("value at frame {row}, channel {col} is not a finite number"),
-        )
-        .into());
+        let message = format!("value at frame {row}, column {col} is not a finite number");
+        return Err(FileError::invalid(path, message).into());
     }
-    let frames = values.rows();
-    let motion = Motion::new(
-        skeleton,
-        1.0 / fps,
-        values.as_slice().iter().map(|&v| f64::from(v)).collect(),
-    );
+    let frames: Vec<f64> = match source {
+        FrameSource::Channels(_) => values.as_slice().iter().map(|&v| f64::from(v)).collect(),
+        FrameSource::PoseFeatures(_) => (0..values.rows())
+            .flat_map(|row| frame_from_pose_features(&skeleton, values.row(row)))
+            .collect(),
+    };
+    let motion = Motion::new(skeleton, 1.0 / fps, frames);
     motion.write(output)?;
-    eprintln!("{frames} frames at {fps} fps -> {}", output.display());
+    eprintln!(
+        "{} frames at {fps} fps -> {}",
+        values.rows(),
+        output.display()
+    );
     Ok(())
 }
 

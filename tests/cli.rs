@@ -346,6 +346,50 @@ fn bvh_write_and_positions_round_trip_through_files() {
     let pelvis = &p.row(0)[3..6];
     assert!((pelvis.iter().map(|x| x * x).sum::<f32>().sqrt() - 93.2).abs() < 1e-4);
 
+    // The same motion as pose features (what `recell dataset` writes) gives the same joints.
+    let genea = dir.path().join("genea");
+    genea_folder(&genea, &standard_clips()[..1]);
+    let arrays = dir.path().join("arrays");
+    assert!(
+        recell(&[
+            "dataset",
+            path_str(&genea),
+            "-o",
+            path_str(&arrays),
+            "--quiet"
+        ])
+        .status
+        .success()
+    );
+    let from_features = dir.path().join("from_features.bvh");
+    let pose = arrays.join("trn/trn_bobby.pose.npy");
+    let output = recell(&[
+        "bvh-write",
+        "--skeleton",
+        skeleton,
+        "--pose-features",
+        path_str(&pose),
+        "-o",
+        path_str(&from_features),
+    ]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let rebuilt = Motion::read(&from_features).unwrap();
+    let original = genea_motion(36);
+    for frame in [0, 20, 34] {
+        let a =
+            recell::motion::kinematics::joint_positions(&rebuilt.skeleton, rebuilt.frame(frame));
+        let b =
+            recell::motion::kinematics::joint_positions(&original.skeleton, original.frame(frame));
+        for (p, q) in a.iter().zip(&b) {
+            assert!((*p - *q).length() < 1e-2, "frame {frame}: {p} vs {q}");
+        }
+    }
+    let message = failure(&["bvh-write", "--skeleton", skeleton, "-o", path_str(&bvh)]);
+    assert!(
+        message.contains("--channels") && message.contains("--pose-features"),
+        "{message}"
+    );
+
     let wrong = dir.path().join("wrong.npy");
     Matrix::zeros(2, 497).write_npy(&wrong).unwrap();
     let message = failure(&[
