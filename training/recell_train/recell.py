@@ -20,13 +20,15 @@ class RecellError(RuntimeError):
 
 
 def binary() -> Path:
-    """$RECELL_BIN, else the project's release or debug build, else `recell` on PATH."""
-    candidates = [os.environ.get("RECELL_BIN")]
-    candidates += [str(PROJECT_ROOT / "target" / kind / "recell") for kind in ("release", "debug")]
-    candidates.append(shutil.which("recell"))
-    for candidate in candidates:
-        if candidate and Path(candidate).is_file():
-            return Path(candidate)
+    """$RECELL_BIN, else the newer of the project's release and debug builds, else `recell` on PATH."""
+    if os.environ.get("RECELL_BIN"):
+        return Path(os.environ["RECELL_BIN"])
+    builds = [PROJECT_ROOT / "target" / kind / "recell" for kind in ("release", "debug")]
+    builds = [b for b in builds if b.is_file()]
+    if builds:
+        return max(builds, key=lambda b: b.stat().st_mtime)
+    if shutil.which("recell"):
+        return Path(shutil.which("recell"))
     raise RecellError("no recell binary: run `cargo build --release` in the project root or set RECELL_BIN")
 
 

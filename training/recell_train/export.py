@@ -1,0 +1,219 @@
+"""python -m recell_train.export RUN_DIR -o models/NAME: the model bundle.
+
+Writes three ONNX graphs with a dynamic batch axis (each an exact rewrite of
+the trained PyTorch modules, checked against them with onnxruntime), the
+bundle.json that holds everything the server needs to reproduce training's
+processing (schema: training/bundle.schema.json), vocab.json for
+`recell features`, and weights.pt for the reference inference.
+
+- frame_encoder.onnx: frame (batch, width) -> encoding (batch, 150)
+- step.onnx: past (batch, 31, 150) = encodings of frames t-30 .. t,
+  future_reversed (batch, 31, 150) = encodings of frames t+30 down to t,
+  previous (batch, latent) -> latent (batch, latent); two native GRU nodes
+- decoder.onnx: latent (batch, latent) -> poses (batch, 3, kept) in [0, 1]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime
+import torch
+from torch import nn
+
+from recell_train.data import DataError
+from recell_train.models import FUTURE, HALF, PAST
+from recell_train.reference import SMOOTHING_ORDER, SMOOTHING_WINDOW, Trained, overlap_average
+
+BUNDLE_FORMAT_VERSION = 1
+PARITY_TOLERANCE = 1e-5
+
+
+class _Step(nn.Module):
+    def __init__(self, trained: Trained) -> None:
+        super().__init__()
+        self.recell = trained.recell
+
+    def forward(self, past, future_reversed, previous):
+        return self.recell.step(self.recell.centre(past, future_reversed), previous)
+
+
+class _Decoder(nn.Module):
+    def __init__(self, trained: Trained) -> None:
+        super().__init__()
+        self.ae = trained.ae
+
+    def forward(self, latent):
+        return self.ae.decode(latent)
+
+
+def _graph_spec(file: str, inputs: list[tuple[str, list]], outputs: list[tuple[str, list]]) -> dict:
+    return {
+        "file": file,
+        "inputs": [{"name": n, "shape": s} for n, s in inputs],
+        "outputs": [{"name": n, "shape": s} for n, s in outputs],
+    }
+
+
+def export_graphs(trained: Trained, out: Path) -> dict:
+    width = trained.weights["feature_width"]
+    hidden = trained.recell.gru_forward.hidden_size
+    latent = trained.recell.latent
+    kept = trained.codec.width
+    specs = {
+        "frame_encoder": _graph_spec(
+            "frame_encoder.onnx", [("frame", ["batch", width])], [("encoding", ["batch", hidden])]
+        ),
+        "step": _graph_spec(
+            "step.onnx",
+            [
+                ("past", ["batch", HALF, hidden]),
+                ("future_reversed", ["batch", HALF, hidden]),
+                ("previous", ["batch", latent]),
+            ],
+            [("latent", ["batch", latent])],
+        ),
+        "decoder": _graph_spec("decoder.onnx", [("latent", ["batch", latent])], [("poses", ["batch", 3, kept])]),
+    }
+    modules = {"frame_encoder": trained.recell.encoder, "step": _Step(trained), "decoder": _Decoder(trained)}
+    for name, spec in specs.items():
+        examples = tuple(torch.zeros(2, *s["shape"][1:]) for s in spec["inputs"])
+        names_in = [s["name"] for s in spec["inputs"]]
+        names_out = [s["name"] for s in spec["outputs"]]
+        torch.onnx.export(
+            modules[name].eval(),
+            examples,
+            str(out / spec["file"]),
+            input_names=names_in,
+            output_names=names_out,
+            dynamic_axes={n: {0: "batch"} for n in names_in + names_out},
+            opset_version=17,
+            dynamo=False,
+        )
+    gru_nodes = [n.op_type for n in onnx.load(str(out / "step.onnx")).graph.node if n.op_type == "GRU"]
+    if len(gru_nodes) != 2:
+        raise DataError(f"step.onnx holds {len(gru_nodes)} GRU nodes, expected 2 (forward and backward)")
+    return specs
+
+
+def bundle_json(trained: Trained, name: str, graphs: dict) -> dict:
+    weights = trained.weights
+    dataset = weights["dataset"]
+    mfcc, text = dataset["speech_columns"]["mfcc"], dataset["speech_columns"]["text"]
+    return {
+        "format": "recell.bundle",
+        "format_version": BUNDLE_FORMAT_VERSION,
+        "name": name,
+        "fps": dataset["fps"],
+        "audio": dataset["mfcc"],
+        "text": {"vocabulary": dataset["vocabulary"]["symbols"], "file": "vocab.json", "lowercase": True},
+        "input": {
+            "width": weights["feature_width"],
+            "mfcc_columns": [0, mfcc],
+            "text_columns": [mfcc, mfcc + text],
+            "transcript_flag_column": mfcc + text,
+            "padding": "frames before the start and after the end of a recording are all zeros",
+        },
+        "window": {"past": PAST, "future": FUTURE},
+        "latent_size": trained.recell.latent,
+        "decoding": {"poses_per_latent": 3, "latent_t_covers_frames": [0, 1, 2], "overlap": "mean"},
+        "smoothing": {
+            "method": "savitzky_golay",
+            "window": SMOOTHING_WINDOW,
+            "order": SMOOTHING_ORDER,
+            "edges": "nearest",
+        },
+        "skeleton": dataset["skeleton"],
+        "pose": {"channels": dataset["pose_channels"], **trained.codec.to_json()},
+        "graphs": graphs,
+        "provenance": {**weights["provenance"], "config": weights["config"]},
+        "metrics": {},
+    }
+
+
+def parity(trained: Trained, bundle: Path, features: np.ndarray) -> float:
+    """Largest difference between onnxruntime on the bundle's graphs and PyTorch,
+    over latents and decoded poses of a whole clip run frame by frame."""
+    from recell_train.reference import generate
+
+    reference = generate(trained, features)
+    sessions = {
+        n: onnxruntime.InferenceSession(str(bundle / f"{n}.onnx")) for n in ("frame_encoder", "step", "decoder")
+    }
+    padded = np.pad(features, ((PAST, FUTURE), (0, 0))).astype(np.float32)
+    encoded = sessions["frame_encoder"].run(None, {"frame": padded})[0]
+    previous = np.zeros((1, trained.recell.latent), np.float32)
+    latents = []
+    for t in range(len(features) - 2):
+        window = encoded[t : t + PAST + 1 + FUTURE]
+        inputs = {
+            "past": window[None, :HALF],
+            "future_reversed": window[None, PAST:][:, ::-1].copy(),
+            "previous": previous,
+        }
+        previous = sessions["step"].run(None, inputs)[0]
+        latents.append(previous[0])
+    latents = np.stack(latents)
+    unit = overlap_average(sessions["decoder"].run(None, {"latent": latents})[0])
+    return float(max(np.abs(latents - reference.latents).max(), np.abs(unit - reference.unit_poses).max()))
+
+
+def export(run: Path, out: Path, parity_features: np.ndarray | None = None) -> Path:
+    weights_path = run / "weights.pt"
+    if not weights_path.is_file():
+        state = "nothing"
+        if (run / "checkpoint.pt").is_file():
+            checkpoint = torch.load(run / "checkpoint.pt", weights_only=False)
+            state = f"a checkpoint at {checkpoint['stage']} epoch {checkpoint['epoch']}"
+        raise DataError(f"{run} has no weights.pt (it holds {state}): train the run to the end first")
+    trained = Trained.load(weights_path)
+    out.mkdir(parents=True, exist_ok=True)
+    graphs = export_graphs(trained, out)
+    bundle = bundle_json(trained, out.name, graphs)
+    (out / "bundle.json").write_text(json.dumps(bundle, indent=1) + "\n")
+    vocabulary = {"format": "recell.vocab.v1", "symbols": bundle["text"]["vocabulary"]}
+    (out / "vocab.json").write_text(json.dumps(vocabulary, indent=2) + "\n")
+    shutil.copyfile(weights_path, out / "weights.pt")
+    if parity_features is not None:
+        worst = parity(trained, out, parity_features)
+        if worst > PARITY_TOLERANCE:
+            raise DataError(f"onnxruntime and PyTorch differ by {worst:.2e} (> {PARITY_TOLERANCE:.0e})")
+        print(f"onnxruntime equals PyTorch within {worst:.2e} over {len(parity_features)} frames", file=sys.stderr)
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m recell_train.export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("run", type=Path, help="a training run folder (python -m recell_train.train)")
+    parser.add_argument("-o", "--output", type=Path, required=True, help="bundle folder, e.g. models/NAME")
+    args = parser.parse_args(argv)
+    try:
+        export(args.run, args.output, parity_features=_first_val_clip_features(args.run))
+    except DataError as error:
+        sys.exit(f"error: {error}")
+    print(f"bundle in {args.output}", file=sys.stderr)
+
+
+def _first_val_clip_features(run: Path) -> np.ndarray | None:
+    """Speech features of one held-out clip, for the parity check."""
+    from recell_train import data as data_module
+    from recell_train.train import add_transcript_flag
+
+    manifest_path = run / "arrays" / "manifest.json"
+    if not manifest_path.is_file():
+        return None
+    corpus = data_module.load(manifest_path.parent)
+    clips = corpus.split("val") or corpus.split("trn")
+    return add_transcript_flag(clips[0].speech)
+
+
+if __name__ == "__main__":
+    main()

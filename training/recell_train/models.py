@@ -1,0 +1,103 @@
+"""The two networks: the windowed auto-encoder (paper §3.3) and ReCell
+(paper §3.2, §3.4, as ../shared/reference/reference-notes.md reads them).
+
+ReCell's encoder is a bidirectional GRU whose output at the window centre is
+all that is used. That output depends only on the forward direction over the
+31 frames up to the centre and the backward direction over the 31 frames from
+the end back to it, so the module holds the two directions as two GRUs and
+runs exactly those steps: the same function as the full bidirectional GRU,
+at half the work, and the form the server's step graph takes.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+PAST = 30  # window frames before the centre
+FUTURE = 30  # and after it
+HALF = PAST + 1  # GRU steps each direction runs: up to and including the centre
+
+
+class WindowedAutoEncoder(nn.Module):
+    """Three consecutive poses in [0, 1] <-> a latent in (-1, 1)."""
+
+    def __init__(self, pose_width: int, latent: int = 60, hidden: int = 512) -> None:
+        super().__init__()
+        self.pose_width = pose_width
+        self.encoder = nn.Sequential(nn.Linear(3 * pose_width, hidden), nn.ReLU(), nn.Linear(hidden, latent), nn.Tanh())
+        self.decoder_layers = nn.Sequential(nn.Linear(latent, hidden), nn.ReLU(), nn.Linear(hidden, 3 * pose_width))
+
+    def encode(self, poses: torch.Tensor) -> torch.Tensor:
+        """(..., 3, pose_width) -> (..., latent)"""
+        return self.encoder(poses.flatten(-2))
+
+    def decode(self, latent: torch.Tensor) -> torch.Tensor:
+        """(..., latent) -> (..., 3, pose_width) in [0, 1]"""
+        out = (torch.tanh(self.decoder_layers(latent)) + 1) / 2
+        return out.unflatten(-1, (3, self.pose_width))
+
+    def forward(self, poses: torch.Tensor) -> torch.Tensor:
+        return self.decode(self.encode(poses))
+
+
+class FrameEncoder(nn.Module):
+    """One speech feature frame -> its highway encoding. The MFCC columns are
+    standardised with the training set's statistics first (fixed, not learnt)."""
+
+    def __init__(self, width: int, mfcc_mean: torch.Tensor, mfcc_std: torch.Tensor, hidden: int = 150) -> None:
+        super().__init__()
+        shift = torch.zeros(width)
+        scale = torch.ones(width)
+        shift[: len(mfcc_mean)] = mfcc_mean
+        scale[: len(mfcc_std)] = mfcc_std
+        self.register_buffer("shift", shift)
+        self.register_buffer("scale", scale)
+        blocks = []
+        for index in range(3):
+            blocks += [
+                nn.Linear(width if index == 0 else hidden, hidden),
+                nn.BatchNorm1d(hidden),
+                nn.ReLU(),
+                nn.Dropout(0.1),
+            ]
+        self.blocks = nn.Sequential(*blocks)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        """(..., width) -> (..., hidden), every frame on its own."""
+        shape = frames.shape[:-1]
+        x = (frames.reshape(-1, frames.shape[-1]) - self.shift) / self.scale
+        return self.blocks(x).reshape(*shape, -1)
+
+
+class ReCell(nn.Module):
+    def __init__(self, feature_width: int, mfcc_mean, mfcc_std, latent: int = 60, hidden: int = 150) -> None:
+        super().__init__()
+        self.latent = latent
+        self.encoder = FrameEncoder(feature_width, torch.as_tensor(mfcc_mean), torch.as_tensor(mfcc_std), hidden)
+        self.gru_forward = nn.GRU(hidden, hidden, batch_first=True)
+        self.gru_backward = nn.GRU(hidden, hidden, batch_first=True)
+        self.previous_highway = nn.Sequential(nn.Linear(latent, 40), nn.ReLU(), nn.Linear(40, hidden), nn.Dropout(0.5))
+        self.fuse = nn.Sequential(nn.BatchNorm1d(3 * hidden), nn.ReLU(), nn.Dropout(0.1), nn.Linear(3 * hidden, latent))
+
+    def centre(self, past: torch.Tensor, future_reversed: torch.Tensor) -> torch.Tensor:
+        """The bidirectional GRU's output at the centre of a window.
+
+        past: (batch, 31, hidden) encodings of frames t-30 .. t;
+        future_reversed: (batch, 31, hidden) encodings of frames t+30 down to t.
+        """
+        _, forward_state = self.gru_forward(past)
+        _, backward_state = self.gru_backward(future_reversed)
+        return torch.cat([forward_state[-1], backward_state[-1]], dim=-1)
+
+    def step(self, centre: torch.Tensor, previous: torch.Tensor) -> torch.Tensor:
+        """Next latent from the window's centre output and the previous latent."""
+        return self.fuse(torch.cat([centre, self.previous_highway(previous)], dim=-1))
+
+    def centres(self, encoded: torch.Tensor, steps: int) -> torch.Tensor:
+        """Centre outputs of `steps` consecutive windows over (batch, steps + 60, hidden)."""
+        windows = encoded.unfold(1, PAST + 1 + FUTURE, 1)  # (batch, steps, hidden, 61)
+        windows = windows.permute(0, 1, 3, 2).reshape(-1, PAST + 1 + FUTURE, encoded.shape[-1])
+        past = windows[:, :HALF]
+        future_reversed = windows[:, PAST:].flip(1)
+        return self.centre(past, future_reversed).reshape(encoded.shape[0], steps, -1)

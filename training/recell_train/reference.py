@@ -1,0 +1,95 @@
+"""The trained models loaded from weights.pt, and reference generation: the
+PyTorch model run frame by frame from a zero start over a whole recording,
+decoded, overlap-averaged, smoothed and de-normalised. This is the oracle that
+the exported graphs and the Rust server must reproduce.
+
+Pipeline for features of N frames (N >= 3):
+1. zero frames pad 30 frames before and after; every frame is encoded once;
+2. for t = 0 .. N-3: the window of frames t-30 .. t+30 and the previous latent
+   (zero for t = 0) give latent t;
+3. latent t decodes to the poses of frames t, t+1, t+2; each pose is the mean
+   of the decodings that cover it (three inside, fewer at the ends);
+4. Savitzky-Golay (window 9, order 3) along time on every channel, the ends
+   extended with their edge values (scipy's mode "nearest");
+5. [0, 1] back to pose features, constant channels re-inserted.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from scipy.signal import savgol_filter
+
+from recell_train.data import DataError, PoseCodec
+from recell_train.models import FUTURE, HALF, PAST, ReCell, WindowedAutoEncoder
+from recell_train.train import WEIGHTS_FORMAT
+
+SMOOTHING_WINDOW, SMOOTHING_ORDER = 9, 3
+
+
+@dataclass
+class Trained:
+    ae: WindowedAutoEncoder
+    recell: ReCell
+    codec: PoseCodec
+    weights: dict
+
+    @classmethod
+    def load(cls, path: Path) -> Trained:
+        try:
+            weights = torch.load(path, weights_only=False)
+        except Exception as error:  # torch raises many kinds for a damaged file
+            raise DataError(f"{path}: cannot read these weights ({error})") from error
+        if not isinstance(weights, dict) or weights.get("format") != WEIGHTS_FORMAT:
+            raise DataError(f"{path}: not a {WEIGHTS_FORMAT} file (was the run trained to the end?)")
+        codec = PoseCodec.from_json(weights["codec"])
+        latent = weights["config"]["latent"]
+        ae = WindowedAutoEncoder(codec.width, latent)
+        ae.load_state_dict(weights["ae"])
+        mean = np.array(weights["mfcc_mean"], np.float32)
+        recell = ReCell(weights["feature_width"], mean, np.array(weights["mfcc_std"], np.float32), latent)
+        recell.load_state_dict(weights["recell"])
+        ae.eval()
+        recell.eval()
+        return cls(ae, recell, codec, weights)
+
+
+@dataclass
+class Generation:
+    features: np.ndarray  # (N, feature width): the model's input
+    latents: np.ndarray  # (N - 2, latent)
+    unit_poses: np.ndarray  # (N, kept) overlap-averaged, before smoothing
+    poses: np.ndarray  # (N, pose features) final
+
+
+def overlap_average(decoded: np.ndarray) -> np.ndarray:
+    """(N - 2, 3, width) decodings -> (N, width): the mean of those covering each frame."""
+    frames = len(decoded) + 2
+    total = np.zeros((frames, decoded.shape[2]), np.float64)
+    count = np.zeros((frames, 1))
+    for offset in range(3):
+        total[offset : offset + len(decoded)] += decoded[:, offset]
+        count[offset : offset + len(decoded)] += 1
+    return (total / count).astype(np.float32)
+
+
+@torch.no_grad()
+def generate(trained: Trained, features: np.ndarray) -> Generation:
+    if len(features) < 3:
+        raise DataError(f"need at least 3 frames of features, got {len(features)}")
+    padded = torch.from_numpy(np.pad(features, ((PAST, FUTURE), (0, 0))).astype(np.float32))
+    encoded = trained.recell.encoder(padded)
+    previous = torch.zeros(1, trained.recell.latent)
+    latents = []
+    for t in range(len(features) - 2):
+        window = encoded[t : t + PAST + 1 + FUTURE]
+        centre = trained.recell.centre(window[None, :HALF], window[None, PAST:].flip(1))
+        previous = trained.recell.step(centre, previous)
+        latents.append(previous[0])
+    latents = torch.stack(latents)
+    unit = overlap_average(trained.ae.decode(latents).numpy())
+    smoothed = savgol_filter(unit, SMOOTHING_WINDOW, SMOOTHING_ORDER, axis=0, mode="nearest")
+    return Generation(features, latents.numpy(), unit, trained.codec.decode(smoothed))

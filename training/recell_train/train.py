@@ -1,0 +1,371 @@
+"""python -m recell_train.train --data DIR --out RUN_DIR: train the windowed
+auto-encoder, then ReCell on its latents.
+
+DIR is a GENEA-layout folder (converted with `recell dataset` into
+RUN_DIR/arrays first) or a `recell dataset` output. RUN_DIR receives
+config.json (every setting of the run), log.jsonl (losses per epoch),
+loss.png, checkpoint.pt (the latest epoch: a stopped run resumes from it)
+and, when both models are trained, weights.pt for `recell_train.export`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import platform
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from torch import nn
+from tqdm import tqdm
+
+from recell_train import data as data_module
+from recell_train.data import Corpus, DataError, PoseCodec
+from recell_train.models import FUTURE, PAST, ReCell, WindowedAutoEncoder
+
+WEIGHTS_FORMAT = "recell.weights.v1"
+
+
+@dataclass
+class TrainConfig:
+    seed: int = 2022
+    latent: int = 60
+    ae_epochs: int = 40
+    ae_batch: int = 512
+    recell_epochs: int = 30
+    recell_batch: int = 128
+    sequence: int = 10  # frames a training sub-sequence rolls out auto-regressively
+    stride: int = 5  # frames between sub-sequence starts
+    sequences_per_epoch: int = 0  # 0: every sub-sequence each epoch; else a random sample of this many
+    zeroing_epochs: int = 10  # epochs that zero the start and, with feedback_probability, the fed-back latent
+    feedback_probability: float = 0.5
+    no_transcript_share: float = 0.3  # sub-sequences trained with the text columns and the flag zeroed
+    difference_loss_weight: float = 0.6
+    learning_rate: float = 1e-3
+    threads: int = 2
+
+    @classmethod
+    def load(cls, path: Path) -> TrainConfig:
+        try:
+            values = json.loads(path.read_text())
+        except (OSError, json.JSONDecodeError) as error:
+            raise DataError(f"{path}: {error}") from error
+        known = {f.name for f in dataclasses.fields(cls)}
+        unknown = sorted(set(values) - known)
+        if unknown:
+            raise DataError(f"{path}: unknown settings {unknown}; known: {sorted(known)}")
+        return cls(**values)
+
+
+def add_transcript_flag(speech: np.ndarray) -> np.ndarray:
+    """The model's input: speech features plus a column saying a transcript is supplied (1)."""
+    return np.concatenate([speech, np.ones((len(speech), 1), np.float32)], axis=1)
+
+
+def triples(unit_poses: np.ndarray) -> np.ndarray:
+    """(frames, width) -> (frames - 2, 3, width): the inputs of latents 0 .. frames - 3."""
+    return np.stack([unit_poses[:-2], unit_poses[1:-1], unit_poses[2:]], axis=1)
+
+
+class Run:
+    """A training run in its folder, resumable from its checkpoint."""
+
+    def __init__(self, out: Path, corpus: Corpus, config: TrainConfig) -> None:
+        self.out, self.corpus, self.config = out, corpus, config
+        torch.set_num_threads(config.threads)
+        torch.manual_seed(config.seed)
+        self.rng = np.random.default_rng(config.seed)
+        trn = corpus.split("trn")
+        self.codec = PoseCodec.fit([c.pose for c in trn])
+        self.mfcc_mean, self.mfcc_std = data_module.mfcc_statistics([c.speech for c in trn], corpus.mfcc_columns)
+        self.feature_width = corpus.mfcc_columns + corpus.text_columns + 1
+        self.ae = WindowedAutoEncoder(self.codec.width, config.latent)
+        self.recell = ReCell(
+            self.feature_width, self.mfcc_mean.astype(np.float32), self.mfcc_std.astype(np.float32), config.latent
+        )
+        self.ae_optimizer = torch.optim.Adam(self.ae.parameters(), lr=config.learning_rate)
+        self.recell_optimizer = torch.optim.Adam(self.recell.parameters(), lr=config.learning_rate)
+        self.stage, self.epoch = "ae", 0
+        self.started = time.time()
+        self.seconds_before = 0.0
+
+    # ---- checkpoints ----
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return self.out / "checkpoint.pt"
+
+    def save_checkpoint(self) -> None:
+        state = {
+            "stage": self.stage,
+            "epoch": self.epoch,
+            "ae": self.ae.state_dict(),
+            "recell": self.recell.state_dict(),
+            "ae_optimizer": self.ae_optimizer.state_dict(),
+            "recell_optimizer": self.recell_optimizer.state_dict(),
+            "torch_rng": torch.get_rng_state(),
+            "numpy_rng": self.rng.bit_generator.state,
+            "seconds": self.seconds_before + time.time() - self.started,
+        }
+        temporary = self.checkpoint_path.with_suffix(".tmp")
+        torch.save(state, temporary)
+        temporary.replace(self.checkpoint_path)
+
+    def resume(self) -> None:
+        if not self.checkpoint_path.is_file():
+            return
+        try:
+            state = torch.load(self.checkpoint_path, weights_only=False)
+            self.ae.load_state_dict(state["ae"])
+            self.recell.load_state_dict(state["recell"])
+            self.ae_optimizer.load_state_dict(state["ae_optimizer"])
+            self.recell_optimizer.load_state_dict(state["recell_optimizer"])
+        except Exception as error:  # torch raises many kinds for a damaged file
+            raise DataError(f"{self.checkpoint_path}: cannot resume from this checkpoint ({error})") from error
+        torch.set_rng_state(state["torch_rng"])
+        self.rng.bit_generator.state = state["numpy_rng"]
+        self.stage, self.epoch, self.seconds_before = state["stage"], state["epoch"], state["seconds"]
+        print(f"resuming {self.out} at {self.stage} epoch {self.epoch}", flush=True)
+
+    def log(self, **record) -> None:
+        with (self.out / "log.jsonl").open("a") as log:
+            log.write(json.dumps(record) + "\n")
+
+    # ---- auto-encoder ----
+
+    def ae_data(self, split: str) -> torch.Tensor:
+        clips = [c for c in self.corpus.split(split) if len(c.pose) >= 3]
+        if not clips:
+            return torch.zeros(0, 3, self.codec.width)
+        return torch.from_numpy(np.concatenate([triples(self.codec.encode(c.pose)) for c in clips]))
+
+    def train_ae(self) -> None:
+        train, val = self.ae_data("trn"), self.ae_data("val")
+        while self.stage == "ae" and self.epoch < self.config.ae_epochs:
+            self.ae.train()
+            order = torch.from_numpy(self.rng.permutation(len(train)))
+            total, batches = 0.0, 0
+            bar = tqdm(
+                order.split(self.config.ae_batch),
+                desc=f"auto-encoder {self.epoch + 1}/{self.config.ae_epochs}",
+                leave=False,
+            )
+            for index in bar:
+                batch = train[index]
+                loss = nn.functional.mse_loss(self.ae(batch), batch)
+                self.ae_optimizer.zero_grad()
+                loss.backward()
+                self.ae_optimizer.step()
+                total, batches = total + loss.item(), batches + 1
+                bar.set_postfix(loss=f"{total / batches:.5f}")
+            val_loss = self.ae_validation(val)
+            self.epoch += 1
+            self.log(stage="ae", epoch=self.epoch, train_loss=total / batches, val_loss=val_loss)
+            print(f"auto-encoder epoch {self.epoch}: train {total / batches:.5f} val {val_loss:.5f}", flush=True)
+            self.save_checkpoint()
+        if self.stage == "ae":
+            self.stage, self.epoch = "recell", 0
+            self.save_checkpoint()
+
+    @torch.no_grad()
+    def ae_validation(self, val: torch.Tensor) -> float | None:
+        if len(val) == 0:
+            return None
+        self.ae.eval()
+        return float(nn.functional.mse_loss(self.ae(val), val))
+
+    # ---- ReCell ----
+
+    @torch.no_grad()
+    def latents(self, clip) -> torch.Tensor:
+        self.ae.eval()
+        return self.ae.encode(torch.from_numpy(triples(self.codec.encode(clip.pose))))
+
+    def sequences(self, split: str) -> tuple[list, list, list, np.ndarray]:
+        """Padded features and latents per clip, and (clip, start) of every sub-sequence."""
+        features, latents, starts = [], [], []
+        length = self.config.sequence
+        for clip in self.corpus.split(split):
+            if len(clip.speech) - 2 < length:
+                continue
+            padded = np.pad(add_transcript_flag(clip.speech), ((PAST, FUTURE + 2), (0, 0)))
+            features.append(torch.from_numpy(padded))
+            latents.append(self.latents(clip))
+            count = len(latents[-1])
+            starts += [(len(features) - 1, s) for s in range(0, count - length + 1, self.config.stride)]
+        return features, latents, starts, np.array(starts, dtype=np.int64).reshape(-1, 2)
+
+    def batch(self, features, latents, chosen: np.ndarray, drop_text: bool):
+        length = self.config.sequence
+        window = length + PAST + FUTURE
+        x = torch.stack([features[c][s : s + window] for c, s in chosen])
+        target = torch.stack([latents[c][s : s + length] for c, s in chosen])
+        previous = torch.stack([latents[c][s - 1] if s > 0 else torch.zeros(self.config.latent) for c, s in chosen])
+        if drop_text:
+            no_text = torch.from_numpy(self.rng.random(len(chosen)) < self.config.no_transcript_share)
+            text = slice(self.corpus.mfcc_columns, self.feature_width)
+            x[no_text, :, text] = 0.0
+        return x, target, previous
+
+    def rollout(self, x, target, previous, training: bool) -> torch.Tensor:
+        """Predicted latents of a batch of sub-sequences, fed back step by step."""
+        config = self.config
+        zeroing = training and self.epoch < config.zeroing_epochs
+        centres = self.recell.centres(self.recell.encoder(x), config.sequence)
+        fed = torch.zeros_like(previous) if zeroing else previous
+        predictions = []
+        for k in range(config.sequence):
+            z = self.recell.step(centres[:, k], fed)
+            predictions.append(z)
+            if training:
+                swap = (torch.rand(len(z)) < config.feedback_probability)[:, None]
+                fed = torch.where(swap, torch.zeros_like(z) if zeroing else target[:, k], z)
+            else:
+                fed = z
+        return torch.stack(predictions, dim=1)
+
+    def loss(self, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        value = nn.functional.mse_loss(predicted, target)
+        difference = nn.functional.mse_loss(predicted.diff(dim=1), target.diff(dim=1))
+        return value + self.config.difference_loss_weight * difference
+
+    def train_recell(self) -> None:
+        features, latents, _, starts = self.sequences("trn")
+        val_features, val_latents, _, val_starts = self.sequences("val")
+        if len(starts) == 0:
+            raise DataError(f"no training clip is longer than {self.config.sequence + 2} frames")
+        while self.stage == "recell" and self.epoch < self.config.recell_epochs:
+            self.recell.train()
+            order = self.rng.permutation(len(starts))
+            if self.config.sequences_per_epoch:
+                order = order[: self.config.sequences_per_epoch]
+            total, batches = 0.0, 0
+            chunks = np.array_split(order, max(1, len(order) // self.config.recell_batch))
+            bar = tqdm(chunks, desc=f"recell {self.epoch + 1}/{self.config.recell_epochs}", leave=False)
+            for chunk in bar:
+                x, target, previous = self.batch(features, latents, starts[chunk], drop_text=True)
+                loss = self.loss(self.rollout(x, target, previous, training=True), target)
+                self.recell_optimizer.zero_grad()
+                loss.backward()
+                self.recell_optimizer.step()
+                total, batches = total + loss.item(), batches + 1
+                bar.set_postfix(loss=f"{total / batches:.5f}")
+            val_loss = self.recell_validation(val_features, val_latents, val_starts)
+            self.epoch += 1
+            self.log(stage="recell", epoch=self.epoch, train_loss=total / batches, val_loss=val_loss)
+            print(f"recell epoch {self.epoch}: train {total / batches:.5f} val {val_loss}", flush=True)
+            self.save_checkpoint()
+        self.stage = "done"
+        self.save_checkpoint()
+
+    @torch.no_grad()
+    def recell_validation(self, features, latents, starts) -> float | None:
+        if len(starts) == 0:
+            return None
+        self.recell.eval()
+        losses = []
+        for chunk in np.array_split(starts, max(1, len(starts) // 256)):
+            x, target, previous = self.batch(features, latents, chunk, drop_text=False)
+            losses.append(float(self.loss(self.rollout(x, target, previous, training=False), target)) * len(chunk))
+        return sum(losses) / len(starts)
+
+    # ---- result ----
+
+    def save_weights(self) -> Path:
+        manifest = self.corpus.manifest
+        weights = {
+            "format": WEIGHTS_FORMAT,
+            "config": dataclasses.asdict(self.config),
+            "ae": self.ae.state_dict(),
+            "recell": self.recell.state_dict(),
+            "codec": self.codec.to_json(),
+            "mfcc_mean": self.mfcc_mean.tolist(),
+            "mfcc_std": self.mfcc_std.tolist(),
+            "feature_width": self.feature_width,
+            "dataset": {
+                key: manifest[key]
+                for key in ("fps", "mfcc", "speech_columns", "vocabulary", "skeleton", "pose_channels")
+            },
+            "provenance": {
+                "data": str(self.corpus.root),
+                "clips": {split: len(self.corpus.split(split)) for split in ("trn", "val")},
+                "training_seconds": round(self.seconds_before + time.time() - self.started, 1),
+                "machine": f"{platform.machine()}, {torch.get_num_threads()} threads, {platform.processor() or '?'}",
+                "torch": torch.__version__,
+            },
+        }
+        path = self.out / "weights.pt"
+        torch.save(weights, path)
+        return path
+
+
+def plot_losses(out: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    for ax, stage, title in zip(
+        axes, ["ae", "recell"], ["auto-encoder (MSE)", "ReCell (MSE + 0.6 diff MSE)"], strict=True
+    ):
+        rows = [r for r in records if r["stage"] == stage]
+        for key in ("train_loss", "val_loss"):
+            points = [(r["epoch"], r[key]) for r in rows if r[key] is not None]
+            if points:
+                ax.plot(*zip(*points, strict=True), label=key.replace("_loss", ""))
+        ax.set_title(title, fontsize=9)
+        ax.set_xlabel("epoch")
+        ax.set_yscale("log")
+        ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(out / "loss.png", dpi=90)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        prog="python -m recell_train.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--data", type=Path, required=True, help="GENEA-layout folder or `recell dataset` output")
+    parser.add_argument("--out", type=Path, required=True, help="run folder (created; resumed if it holds a run)")
+    parser.add_argument("--config", type=Path, help="JSON file of TrainConfig settings to override")
+    parser.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="override single settings")
+    args = parser.parse_args(argv)
+    try:
+        run_training(args)
+    except DataError as error:
+        sys.exit(f"error: {error}")
+
+
+def run_training(args) -> Path:
+    config = TrainConfig.load(args.config) if args.config else TrainConfig()
+    for assignment in args.set:
+        name, _, value = assignment.partition("=")
+        if name not in {f.name for f in dataclasses.fields(TrainConfig)}:
+            raise DataError(f"--set {assignment}: unknown setting {name!r}")
+        config = dataclasses.replace(config, **{name: type(getattr(config, name))(value)})
+    args.out.mkdir(parents=True, exist_ok=True)
+    config_path = args.out / "config.json"
+    if config_path.is_file() and json.loads(config_path.read_text()) != dataclasses.asdict(config):
+        raise DataError(f"{config_path}: this run was started with other settings; use a new --out")
+    config_path.write_text(json.dumps(dataclasses.asdict(config), indent=2) + "\n")
+    corpus = data_module.load(data_module.prepare(args.data, args.out / "arrays"))
+    run = Run(args.out, corpus, config)
+    run.resume()
+    run.train_ae()
+    run.train_recell()
+    plot_losses(args.out)
+    path = run.save_weights()
+    print(f"weights in {path}", flush=True)
+    return path
+
+
+if __name__ == "__main__":
+    main()
