@@ -153,6 +153,11 @@ fn features(
         Some(path) => read_transcript(path)?,
         None => Vec::new(),
     };
+    let unknown = vocabulary.unknown_characters(words.iter().map(|w| w.word.as_str()));
+    if !unknown.is_empty() {
+        let listed: String = unknown.iter().collect();
+        eprintln!("warning: characters outside the vocabulary, fed as UNK: {listed:?}");
+    }
     let pcm = read_wav(audio)?;
     let features = SpeechFeatures::new(MfccConfig::default(), vocabulary)?;
     let matrix = features.compute(&pcm, &words).with_context(|| {

@@ -228,6 +228,16 @@ fn convert_clip(
     out: &Path,
     progress: &mut dyn FnMut(Progress),
 ) -> Result<ClipEntry, DatasetError> {
+    let unknown = features
+        .vocabulary()
+        .unknown_characters(words.iter().map(|w| w.word.as_str()));
+    if !unknown.is_empty() {
+        let listed: String = unknown.iter().collect();
+        progress(Progress::Warning(format!(
+            "{}/{}: characters outside the trn/ vocabulary, fed as UNK: {listed:?}",
+            clip.split, clip.name
+        )));
+    }
     let pcm = read_wav(&clip.wav)?;
     let mut speech = features
         .compute(&pcm, words)

@@ -92,6 +92,20 @@ impl Vocabulary {
             .collect()
     }
 
+    /// The distinct characters of `words` (lower-cased) that this vocabulary
+    /// lacks, which become UNK, in order of first appearance.
+    pub fn unknown_characters<'a>(&self, words: impl IntoIterator<Item = &'a str>) -> Vec<char> {
+        let mut unknown = Vec::new();
+        for word in words {
+            for c in word.to_lowercase().chars() {
+                if !self.index.contains_key(&c) && !unknown.contains(&c) {
+                    unknown.push(c);
+                }
+            }
+        }
+        unknown
+    }
+
     pub fn to_json(&self) -> String {
         let symbols = [PAD_NAME.to_string(), UNK_NAME.to_string()]
             .into_iter()
@@ -622,6 +636,15 @@ mod tests {
     fn unknown_characters_are_unk_and_case_is_folded() {
         let vocab = Vocabulary::default_english();
         assert_eq!(vocab.encode("Hé"), vec![vocab.encode("h")[0], UNK]);
+    }
+
+    #[test]
+    fn unknown_characters_are_listed_once() {
+        let vocab = Vocabulary::build(["abc"]);
+        assert_eq!(
+            vocab.unknown_characters(["Cab", "déjà", "vu"]),
+            vec!['d', 'é', 'j', 'à', 'v', 'u']
+        );
     }
 
     #[test]

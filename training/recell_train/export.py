@@ -29,6 +29,7 @@ from torch import nn
 
 from recell_train.data import DataError
 from recell_train.models import FUTURE, HALF, PAST
+from recell_train.recell import RecellError
 from recell_train.reference import SMOOTHING_ORDER, SMOOTHING_WINDOW, Trained, overlap_average
 
 BUNDLE_FORMAT_VERSION = 1
@@ -197,7 +198,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     try:
         export(args.run, args.output, parity_features=_first_val_clip_features(args.run))
-    except DataError as error:
+    except (DataError, RecellError) as error:
         sys.exit(f"error: {error}")
     print(f"bundle in {args.output}", file=sys.stderr)
 

@@ -7,6 +7,7 @@ from __future__ import annotations
 import os
 import shutil
 import subprocess
+import sys
 import tempfile
 from pathlib import Path
 
@@ -33,10 +34,13 @@ def binary() -> Path:
 
 
 def run(*args: str | Path) -> str:
-    """Runs recell; its error message becomes the exception's."""
+    """Runs recell; its error message becomes the exception's, its warnings are passed on."""
     result = subprocess.run([str(binary()), *map(str, args)], capture_output=True, text=True)
     if result.returncode != 0:
         raise RecellError(result.stderr.strip() or f"recell {args[0]} failed with status {result.returncode}")
+    for line in result.stderr.splitlines():
+        if line.startswith("warning:"):
+            print(line, file=sys.stderr)
     return result.stdout
 
 

@@ -27,6 +27,7 @@ from tqdm import tqdm
 from recell_train import data as data_module
 from recell_train.data import Corpus, DataError, PoseCodec
 from recell_train.models import FUTURE, PAST, ReCell, WindowedAutoEncoder
+from recell_train.recell import RecellError
 
 WEIGHTS_FORMAT = "recell.weights.v1"
 
@@ -340,7 +341,7 @@ def main(argv: list[str] | None = None) -> None:
     args = parser.parse_args(argv)
     try:
         run_training(args)
-    except DataError as error:
+    except (DataError, RecellError) as error:
         sys.exit(f"error: {error}")
 
 

@@ -1,0 +1,161 @@
+"""Train, export and infer end to end on the tiny corpus: the exported graphs
+equal PyTorch, inference writes a BVH the Rust side reads, and bad input
+(missing files, damaged checkpoints, untrained runs) fails clearly."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import onnx
+import onnxruntime
+import pytest
+
+from recell_train import recell
+from recell_train.data import DataError
+from recell_train.export import PARITY_TOLERANCE, export, parity
+from recell_train.infer import main as infer_main
+from recell_train.reference import Trained, generate
+from recell_train.train import add_transcript_flag
+from recell_train.train import main as train_main
+
+TINY = ["ae_epochs=1", "recell_epochs=2", "zeroing_epochs=1", "recell_batch=32", "sequences_per_epoch=256"]
+SPEECH = Path(__file__).resolve().parents[2] / "tests" / "data" / "speech"
+
+
+@pytest.fixture(scope="module")
+def run(tiny_corpus, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("run")
+    train_main(["--data", str(tiny_corpus), "--out", str(out), "--set", *TINY])
+    return out
+
+
+@pytest.fixture(scope="module")
+def bundle(run, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("bundle") / "tiny"
+    features = add_transcript_flag(np.load(next((run / "arrays" / "val").glob("*.speech.npy"))))
+    return export(run, out, parity_features=features)
+
+
+def test_training_logs_every_epoch_and_plots(run):
+    records = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    assert [(r["stage"], r["epoch"]) for r in records] == [("ae", 1), ("recell", 1), ("recell", 2)]
+    assert all(np.isfinite(r["train_loss"]) and np.isfinite(r["val_loss"]) for r in records)
+    assert (run / "loss.png").stat().st_size > 0
+    assert json.loads((run / "config.json").read_text())["recell_epochs"] == 2
+
+
+def test_training_is_deterministic(tiny_corpus, run, tmp_path):
+    train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", *TINY])
+    first, second = Trained.load(run / "weights.pt"), Trained.load(tmp_path / "weights.pt")
+    for name, value in first.recell.state_dict().items():
+        assert np.array_equal(value.numpy(), second.recell.state_dict()[name].numpy()), name
+
+
+def test_bundle_graphs_equal_pytorch(bundle, run):
+    trained = Trained.load(bundle / "weights.pt")
+    features = add_transcript_flag(np.load(next((run / "arrays" / "trn").glob("*.speech.npy"))))
+    assert parity(trained, bundle, features) < PARITY_TOLERANCE
+    assert [n.op_type for n in onnx.load(str(bundle / "step.onnx")).graph.node].count("GRU") == 2
+
+
+def test_step_graph_batches(bundle):
+    """Sessions stepped together in one batch get what each gets alone."""
+    session = onnxruntime.InferenceSession(str(bundle / "step.onnx"))
+    rng = np.random.default_rng(0)
+    spec = json.loads((bundle / "bundle.json").read_text())["graphs"]["step"]["inputs"]
+    batch = {s["name"]: rng.standard_normal((5, *s["shape"][1:])).astype(np.float32) for s in spec}
+    together = session.run(None, batch)[0]
+    for i in range(5):
+        alone = session.run(None, {name: value[i : i + 1] for name, value in batch.items()})[0]
+        assert np.abs(alone[0] - together[i]).max() < 1e-6
+
+
+def test_bundle_json_describes_the_graphs(bundle):
+    description = json.loads((bundle / "bundle.json").read_text())
+    assert description["format_version"] == 1
+    width = description["input"]["width"]
+    assert description["graphs"]["frame_encoder"]["inputs"][0]["shape"] == ["batch", width]
+    kept = len(description["pose"]["kept_channels"])
+    assert description["graphs"]["decoder"]["outputs"][0]["shape"] == ["batch", 3, kept]
+    assert len(description["pose"]["channels"]) == 3 + 3 * 83
+    for graph in description["graphs"].values():
+        model = onnx.load(str(bundle / graph["file"]))
+        assert [i.name for i in model.graph.input] == [i["name"] for i in graph["inputs"]]
+
+
+def test_infer_writes_a_bvh_and_golden_files(bundle, tmp_path):
+    out = tmp_path / "mary.bvh"
+    golden = tmp_path / "golden"
+    infer_main(
+        [
+            "--bundle",
+            str(bundle),
+            str(SPEECH / "mary.wav"),
+            "--words",
+            str(SPEECH / "mary.TextGrid"),
+            "-o",
+            str(out),
+            "--golden",
+            str(golden),
+        ]
+    )
+    info = recell.run("bvh-info", out)
+    assert "joints: 83" in info and "frames: 56" in info
+    poses = np.load(golden / "poses.npy")
+    assert poses.shape == (56, 3 + 3 * 83)
+    assert np.load(golden / "latents.npy").shape == (54, 60)
+    features = np.load(golden / "features.npy")
+    assert features[:, -1].min() == 1.0, "a transcript was supplied"
+    # The golden poses are what generate() gives for the golden features.
+    again = generate(Trained.load(bundle / "weights.pt"), features)
+    assert np.abs(again.poses - poses).max() < 1e-5
+
+
+def test_infer_without_words_clears_the_transcript_flag(bundle, tmp_path):
+    infer_main(
+        ["--bundle", str(bundle), str(SPEECH / "bobby.wav"), "-o", str(tmp_path / "b.bvh"), "--golden", str(tmp_path)]
+    )
+    features = np.load(tmp_path / "features.npy")
+    assert features[:, -1].max() == 0.0 and not features[:, 26:].any()
+
+
+def test_missing_clip_files_are_named(tiny_corpus, tmp_path):
+    broken = tmp_path / "broken"
+    shutil.copytree(tiny_corpus, broken)
+    next((broken / "trn" / "bvh").glob("*.bvh")).unlink()
+    with pytest.raises(SystemExit, match="is missing trn/bvh/"):
+        train_main(["--data", str(broken), "--out", str(tmp_path / "run"), "--set", *TINY])
+
+
+def test_mismatched_arrays_are_named(run, tmp_path):
+    arrays = tmp_path / "arrays"
+    shutil.copytree(run / "arrays", arrays)
+    victim = next((arrays / "trn").glob("*.pose.npy"))
+    np.save(victim, np.load(victim)[:-5])
+    with pytest.raises(SystemExit, match="do not match the manifest"):
+        train_main(["--data", str(arrays), "--out", str(tmp_path / "run"), "--set", *TINY])
+
+
+def test_a_damaged_checkpoint_is_reported(run, tmp_path):
+    (tmp_path / "config.json").write_text((run / "config.json").read_text())
+    (tmp_path / "checkpoint.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(SystemExit, match="cannot resume from this checkpoint"):
+        train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", *TINY])
+
+
+def test_an_untrained_run_cannot_be_exported(run, tmp_path):
+    (tmp_path / "checkpoint.pt").write_bytes((run / "checkpoint.pt").read_bytes())
+    with pytest.raises(DataError, match="has no weights.pt .* train the run to the end first"):
+        export(tmp_path, tmp_path / "bundle")
+
+
+def test_unknown_characters_are_reported(bundle, tmp_path, capsys):
+    words = tmp_path / "words.tsv"
+    words.write_text("0.1\t0.5\tnaïve\n0.5\t0.9\tcafé\n")
+    infer_main(
+        ["--bundle", str(bundle), str(SPEECH / "bobby.wav"), "--words", str(words), "-o", str(tmp_path / "x.bvh")]
+    )
+    assert "characters outside the vocabulary, fed as UNK" in capsys.readouterr().err
