@@ -296,13 +296,23 @@ class Run:
                 "data": str(self.corpus.root),
                 "clips": {split: len(self.corpus.split(split)) for split in ("trn", "val")},
                 "training_seconds": round(self.seconds_before + time.time() - self.started, 1),
-                "machine": f"{platform.machine()}, {torch.get_num_threads()} threads, {platform.processor() or '?'}",
+                "machine": f"{cpu_name()}, {torch.get_num_threads()} threads",
                 "torch": torch.__version__,
             },
         }
         path = self.out / "weights.pt"
         torch.save(weights, path)
         return path
+
+
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.machine()
 
 
 def plot_losses(out: Path) -> None:

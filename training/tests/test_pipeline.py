@@ -8,6 +8,7 @@ import json
 import shutil
 from pathlib import Path
 
+import jsonschema
 import numpy as np
 import onnx
 import onnxruntime
@@ -75,6 +76,9 @@ def test_step_graph_batches(bundle):
 
 def test_bundle_json_describes_the_graphs(bundle):
     description = json.loads((bundle / "bundle.json").read_text())
+    schema = json.loads((Path(__file__).resolve().parents[1] / "bundle.schema.json").read_text())
+    jsonschema.Draft202012Validator.check_schema(schema)
+    jsonschema.validate(description, schema, cls=jsonschema.Draft202012Validator)
     assert description["format_version"] == 1
     width = description["input"]["width"]
     assert description["graphs"]["frame_encoder"]["inputs"][0]["shape"] == ["batch", width]
