@@ -16,26 +16,25 @@ def skeleton_path() -> Path:
     return DEFAULT_SKELETON
 
 
-@pytest.fixture(scope="session")
-def tiny_corpus(tmp_path_factory, skeleton_path) -> Path:
-    out = tmp_path_factory.mktemp("corpus")
-    synth_main(
-        [
-            "--out",
-            str(out),
-            "--hours",
-            "0.012",
-            "--clip-seconds",
-            "12",
-            "16",
-            "--val-fraction",
-            "0.34",
-            "--jobs",
-            "2",
-            "--seed",
-            "7",
-            "--skeleton",
-            str(skeleton_path),
-        ]
-    )
+def make_tiny_corpus(out: Path, skeleton: Path, jobs: int) -> Path:
+    """About a minute of synthetic corpus, trn and val, always the same for the same seed."""
+    arguments = {
+        "--out": out,
+        "--hours": 0.017,
+        "--val-fraction": 0.34,
+        "--jobs": jobs,
+        "--seed": 7,
+        "--skeleton": skeleton,
+    }
+    synth_main([str(part) for pair in arguments.items() for part in pair] + ["--clip-seconds", "12", "16"])
     return out
+
+
+@pytest.fixture(scope="session")
+def tiny_corpus_maker(skeleton_path):
+    return lambda out, jobs=2: make_tiny_corpus(out, skeleton_path, jobs)
+
+
+@pytest.fixture(scope="session")
+def tiny_corpus(tmp_path_factory, tiny_corpus_maker) -> Path:
+    return tiny_corpus_maker(tmp_path_factory.mktemp("corpus"))

@@ -10,7 +10,6 @@ import numpy as np
 import pytest
 
 from recell_train import recell
-from recell_train.synth.__main__ import main as synth_main
 from recell_train.synth.corpus import ClipPlan, make_clip
 from recell_train.synth.motion import FPS, Skeleton
 from recell_train.synth.tts import ESPEAK_VOICES, Synthesizer, Voice
@@ -48,27 +47,8 @@ def test_corpus_has_the_genea_layout_and_converts(tiny_corpus, tmp_path):
         assert abs(clip["audio_frames"] - clip["motion_frames"]) <= 1
 
 
-def test_generation_is_deterministic(tiny_corpus, tmp_path, skeleton_path):
-    again = tmp_path / "again"
-    synth_main(
-        [
-            "--out",
-            str(again),
-            "--hours",
-            "0.012",
-            "--clip-seconds",
-            "12",
-            "16",
-            "--val-fraction",
-            "0.34",
-            "--jobs",
-            "1",
-            "--seed",
-            "7",
-            "--skeleton",
-            str(skeleton_path),
-        ]
-    )
+def test_generation_is_deterministic(tiny_corpus, tmp_path, tiny_corpus_maker):
+    again = tiny_corpus_maker(tmp_path / "again", jobs=1)
     for path in sorted((tiny_corpus / "trn").rglob("*.*")):
         assert path.read_bytes() == (again / path.relative_to(tiny_corpus)).read_bytes(), path
 
