@@ -51,6 +51,19 @@ def metrics_table(metrics: dict) -> str:
     return "\n".join(lines)
 
 
+def quality_remark(metrics: dict) -> str:
+    """A plain sentence on how much the model moves compared with the ground truth."""
+    ratio = metrics["with_transcript"]["wrist_speed_mean_cm_s"] / metrics["natural"]["wrist_speed_mean_cm_s"]
+    remark = f"The model's wrists move at {ratio:.0%} of the ground truth's mean speed"
+    if ratio < 0.5:
+        return (
+            remark + ": it stays close to the mean pose and gestures far less than its training data (the "
+            "regression to the mean of a model trained with a mean-squared loss, and a short CPU training run). "
+            "Treat this bundle as a working default for the plumbing, not as a good gesture model."
+        )
+    return remark + "."
+
+
 def write_card(bundle: Path, corpus_dir: Path, run: Path | None) -> Path:
     description = json.loads((bundle / "bundle.json").read_text())
     metrics = json.loads((bundle / "metrics.json").read_text())
@@ -96,6 +109,11 @@ sub-sequences had the text and the flag zeroed, so the model also gestures from 
 
 ![loss curves](loss.png)
 
+Generated for held-out clip val_synth_0000 with its transcript, 20–24 s (`generated-val.png`, made with
+`python -m recell_train.render`):
+
+![generated motion](generated-val.png)
+
 ## Objective metrics
 On the {metrics["clips"]} held-out synthetic clips (val/), against their ground truth, computed by
 `python -m recell_train.evaluate` (definitions in its module documentation):
@@ -104,6 +122,8 @@ On the {metrics["clips"]} held-out synthetic clips (val/), against their ground 
 
 Coupling is the correlation of wrist speed with the loudness of the audio (the mix, partner included); the
 matched–mismatched gap is what says the motion follows its own speech.
+
+{quality_remark(metrics)}
 
 ## Limits
 - Synthetic voices and procedural motion only: expect the generator's gesture repertoire, not human variety.

@@ -33,7 +33,8 @@ from recell_train.recell import RecellError
 from recell_train.reference import SMOOTHING_ORDER, SMOOTHING_WINDOW, Trained, overlap_average
 
 BUNDLE_FORMAT_VERSION = 1
-PARITY_TOLERANCE = 1e-5
+PARITY_TOLERANCE = 1e-5  # any graph against its PyTorch module, given the same inputs
+FREE_RUNNING_TOLERANCE = 1e-3  # the whole auto-regressive loop, each side on its own outputs
 
 
 class _Step(nn.Module):
@@ -138,9 +139,16 @@ def bundle_json(trained: Trained, name: str, graphs: dict) -> dict:
     }
 
 
-def parity(trained: Trained, bundle: Path, features: np.ndarray) -> float:
-    """Largest difference between onnxruntime on the bundle's graphs and PyTorch,
-    over latents and decoded poses of a whole clip run frame by frame."""
+def parity(trained: Trained, bundle: Path, features: np.ndarray) -> dict[str, float]:
+    """How far onnxruntime on the bundle's graphs is from PyTorch over a whole clip run frame by frame.
+
+    "same_inputs": the largest difference of any graph's output when each graph gets exactly the
+    inputs PyTorch's own run gave that module (the frames, PyTorch's window encodings and previous
+    latent, PyTorch's latents): whether the graphs compute the same functions.
+    "free_running": the largest difference of latents and decoded poses when onnxruntime runs the
+    whole loop on its own outputs, where float32 rounding differences feed back through the
+    auto-regression.
+    """
     from recell_train.reference import generate
 
     reference = generate(trained, features)
@@ -148,21 +156,43 @@ def parity(trained: Trained, bundle: Path, features: np.ndarray) -> float:
         n: onnxruntime.InferenceSession(str(bundle / f"{n}.onnx")) for n in ("frame_encoder", "step", "decoder")
     }
     padded = np.pad(features, ((PAST, FUTURE), (0, 0))).astype(np.float32)
+    with torch.no_grad():
+        torch_encoded = trained.recell.encoder(torch.from_numpy(padded)).numpy()
     encoded = sessions["frame_encoder"].run(None, {"frame": padded})[0]
-    previous = np.zeros((1, trained.recell.latent), np.float32)
-    latents = []
+    worst_same = float(np.abs(encoded - torch_encoded).max())
+
+    def step(windows: np.ndarray, previous: np.ndarray) -> np.ndarray:
+        inputs = {"past": windows[None, :HALF], "future_reversed": windows[PAST:][::-1][None].copy()}
+        return sessions["step"].run(None, {**inputs, "previous": previous[None]})[0][0]
+
+    previous = np.zeros(trained.recell.latent, np.float32)
+    free = []
     for t in range(len(features) - 2):
-        window = encoded[t : t + PAST + 1 + FUTURE]
-        inputs = {
-            "past": window[None, :HALF],
-            "future_reversed": window[None, PAST:][:, ::-1].copy(),
-            "previous": previous,
-        }
-        previous = sessions["step"].run(None, inputs)[0]
-        latents.append(previous[0])
-    latents = np.stack(latents)
-    unit = overlap_average(sessions["decoder"].run(None, {"latent": latents})[0])
-    return float(max(np.abs(latents - reference.latents).max(), np.abs(unit - reference.unit_poses).max()))
+        window = slice(t, t + PAST + 1 + FUTURE)
+        torch_previous = reference.latents[t - 1] if t > 0 else np.zeros_like(previous)
+        same = step(torch_encoded[window], torch_previous)
+        worst_same = max(worst_same, float(np.abs(same - reference.latents[t]).max()))
+        previous = step(encoded[window], previous)
+        free.append(previous)
+    decoded = sessions["decoder"].run(None, {"latent": reference.latents})[0]
+    with torch.no_grad():
+        torch_decoded = trained.ae.decode(torch.from_numpy(reference.latents)).numpy()
+    worst_same = max(worst_same, float(np.abs(decoded - torch_decoded).max()))
+    free = np.stack(free)
+    unit = overlap_average(sessions["decoder"].run(None, {"latent": free})[0])
+    worst_free = max(np.abs(free - reference.latents).max(), np.abs(unit - reference.unit_poses).max())
+    return {"same_inputs": worst_same, "free_running": float(worst_free)}
+
+
+def check_parity(trained: Trained, bundle: Path, features: np.ndarray) -> dict[str, float]:
+    result = parity(trained, bundle, features)
+    if result["same_inputs"] > PARITY_TOLERANCE or result["free_running"] > FREE_RUNNING_TOLERANCE:
+        raise DataError(
+            f"onnxruntime and PyTorch differ by {result['same_inputs']:.2e} on the same inputs (limit "
+            f"{PARITY_TOLERANCE:.0e}) and by {result['free_running']:.2e} running freely "
+            f"(limit {FREE_RUNNING_TOLERANCE:.0e})"
+        )
+    return result
 
 
 def export(run: Path, out: Path, parity_features: np.ndarray | None = None) -> Path:
@@ -182,10 +212,12 @@ def export(run: Path, out: Path, parity_features: np.ndarray | None = None) -> P
     (out / "vocab.json").write_text(json.dumps(vocabulary, indent=2) + "\n")
     shutil.copyfile(weights_path, out / "weights.pt")
     if parity_features is not None:
-        worst = parity(trained, out, parity_features)
-        if worst > PARITY_TOLERANCE:
-            raise DataError(f"onnxruntime and PyTorch differ by {worst:.2e} (> {PARITY_TOLERANCE:.0e})")
-        print(f"onnxruntime equals PyTorch within {worst:.2e} over {len(parity_features)} frames", file=sys.stderr)
+        result = check_parity(trained, out, parity_features)
+        print(
+            f"onnxruntime equals PyTorch within {result['same_inputs']:.2e} on the same inputs and "
+            f"{result['free_running']:.2e} running freely, over {len(parity_features)} frames",
+            file=sys.stderr,
+        )
     return out
 
 

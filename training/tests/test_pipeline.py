@@ -16,7 +16,7 @@ import pytest
 
 from recell_train import recell
 from recell_train.data import DataError
-from recell_train.export import PARITY_TOLERANCE, export, parity
+from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
 from recell_train.infer import main as infer_main
 from recell_train.reference import Trained, generate
 from recell_train.train import add_transcript_flag
@@ -58,7 +58,9 @@ def test_training_is_deterministic(tiny_corpus, run, tmp_path):
 def test_bundle_graphs_equal_pytorch(bundle, run):
     trained = Trained.load(bundle / "weights.pt")
     features = add_transcript_flag(np.load(next((run / "arrays" / "trn").glob("*.speech.npy"))))
-    assert parity(trained, bundle, features) < PARITY_TOLERANCE
+    result = parity(trained, bundle, features)
+    assert result["same_inputs"] < PARITY_TOLERANCE
+    assert result["free_running"] < FREE_RUNNING_TOLERANCE
     assert [n.op_type for n in onnx.load(str(bundle / "step.onnx")).graph.node].count("GRU") == 2
 
 
