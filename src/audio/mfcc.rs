@@ -216,25 +216,29 @@ fn periodic_hann(n: usize) -> Vec<f32> {
         .collect()
 }
 
-/// Slaney's mel scale: linear below 1 kHz, logarithmic above.
+/// Slaney's mel scale: linear (200/3 Hz a mel) below 1 kHz, logarithmic above,
+/// 27 mels for each factor of 6.4 in frequency.
+const MEL_LINEAR_HZ: f64 = 200.0 / 3.0;
+const MEL_KNEE_HZ: f64 = 1000.0;
+
+fn mel_log_step() -> f64 {
+    6.4f64.ln() / 27.0
+}
+
 fn hz_to_mel(hz: f64) -> f64 {
-    const LINEAR_STEP: f64 = 200.0 / 3.0;
-    let log_step = 6.4f64.ln() / 27.0;
-    if hz < 1000.0 {
-        hz / LINEAR_STEP
+    if hz < MEL_KNEE_HZ {
+        hz / MEL_LINEAR_HZ
     } else {
-        1000.0 / LINEAR_STEP + (hz / 1000.0).ln() / log_step
+        MEL_KNEE_HZ / MEL_LINEAR_HZ + (hz / MEL_KNEE_HZ).ln() / mel_log_step()
     }
 }
 
 fn mel_to_hz(mel: f64) -> f64 {
-    const LINEAR_STEP: f64 = 200.0 / 3.0;
-    let log_step = 6.4f64.ln() / 27.0;
-    let knee = 1000.0 / LINEAR_STEP;
+    let knee = MEL_KNEE_HZ / MEL_LINEAR_HZ;
     if mel < knee {
-        mel * LINEAR_STEP
+        mel * MEL_LINEAR_HZ
     } else {
-        1000.0 * (log_step * (mel - knee)).exp()
+        MEL_KNEE_HZ * (mel_log_step() * (mel - knee)).exp()
     }
 }
 
