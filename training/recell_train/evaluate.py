@@ -33,8 +33,9 @@ from recell_train import recell
 from recell_train.data import DataError
 from recell_train.infer import speech_features, write_bvh
 from recell_train.reference import Trained, generate
+from recell_train.synth.corpus import frame_rms
+from recell_train.synth.motion import FPS
 
-FPS = 30
 UPPER_BODY = [
     "b_spine0",
     "b_spine1",
@@ -96,12 +97,6 @@ def beat_consistency(beats: np.ndarray, onsets: np.ndarray) -> float:
     return float(np.exp(-(distance**2) / (2 * BEAT_SIGMA**2)).mean())
 
 
-def loudness(samples: np.ndarray, rate: int, frames: int) -> np.ndarray:
-    hop = rate // FPS
-    padded = np.pad(samples, (0, max(0, frames * hop - len(samples))))[: frames * hop]
-    return np.sqrt(np.mean(padded.reshape(frames, hop) ** 2, axis=1))
-
-
 def coupling(positions: np.ndarray, wrists: list[int], level: np.ndarray) -> float:
     speed = speeds(positions, wrists).sum(axis=1)
     n = min(len(speed), len(level) - 1)
@@ -134,7 +129,7 @@ def evaluate(bundle: Path, genea: Path, limit: int | None = None) -> dict:
                     write_bvh(bundle, generation.poses, out)
                     positions = recell.joint_positions(out)
                 collected[mode]["positions"].append(positions)
-                collected[mode]["levels"].append(loudness(samples, rate, len(positions)))
+                collected[mode]["levels"].append(frame_rms(samples, rate, len(positions)))
                 collected[mode]["onsets"].append(onsets)
     natural_hist = histogram(np.concatenate([speeds(p, wrists).ravel() for p in collected["natural"]["positions"]]))
     results = {"clips": len(clips), "data": str(genea)}

@@ -83,12 +83,16 @@ def noise(rng: np.random.Generator, length: int) -> np.ndarray:
     return shaped / rms(shaped)
 
 
+def frame_rms(samples: np.ndarray, rate: int, frames: int) -> np.ndarray:
+    """RMS of each motion frame's share of the samples (zeros past the end)."""
+    hop = rate // FPS
+    padded = np.pad(samples, (0, max(0, frames * hop - len(samples))))[: frames * hop]
+    return np.sqrt(np.mean(padded.reshape(frames, hop) ** 2, axis=1) + 1e-12)
+
+
 def loudness_per_frame(track: np.ndarray, frames: int) -> np.ndarray:
     """0 (silent) to 1 (loud) per motion frame, from the speaker's own track."""
-    hop = SAMPLE_RATE // FPS
-    padded = np.pad(track, (0, max(0, frames * hop - len(track))))[: frames * hop]
-    level = np.sqrt(np.mean(padded.reshape(frames, hop) ** 2, axis=1) + 1e-12)
-    db = 20 * np.log10(level)
+    db = 20 * np.log10(frame_rms(track, SAMPLE_RATE, frames))
     return np.clip((db + 45.0) / 30.0, 0.0, 1.0)
 
 
