@@ -14,5 +14,7 @@ pub mod cli;
 pub mod dataset;
 pub mod error;
 pub mod features;
+pub mod model;
 pub mod motion;
+pub mod stream;
 pub mod text;

@@ -121,28 +121,33 @@ impl Vocabulary {
     pub fn from_json(text: &str) -> Result<Self, SyntaxError> {
         let file: VocabularyJson =
             serde_json::from_str(text).map_err(|e| SyntaxError::new(e.line(), e.to_string()))?;
-        let invalid = |message: String| SyntaxError::new(1, message);
         if file.format != VOCAB_FORMAT {
-            return Err(invalid(format!(
-                "format is '{}', expected '{VOCAB_FORMAT}'",
-                file.format
-            )));
+            return Err(SyntaxError::new(
+                1,
+                format!("format is '{}', expected '{VOCAB_FORMAT}'", file.format),
+            ));
         }
-        if file.symbols.len() < 2 || file.symbols[0] != PAD_NAME || file.symbols[1] != UNK_NAME {
-            return Err(invalid(format!(
+        Self::from_symbols(&file.symbols).map_err(|message| SyntaxError::new(1, message))
+    }
+
+    /// The vocabulary of a symbol list in one-hot order, PAD and UNK first
+    /// (the `symbols` of vocab.json, the `text.vocabulary` of a bundle).
+    pub fn from_symbols(symbols: &[String]) -> Result<Self, String> {
+        if symbols.len() < 2 || symbols[0] != PAD_NAME || symbols[1] != UNK_NAME {
+            return Err(format!(
                 "symbols must start with \"{PAD_NAME}\", \"{UNK_NAME}\""
-            )));
+            ));
         }
-        let mut characters = Vec::with_capacity(file.symbols.len() - 2);
-        for (i, symbol) in file.symbols.iter().enumerate().skip(2) {
+        let mut characters = Vec::with_capacity(symbols.len() - 2);
+        for (i, symbol) in symbols.iter().enumerate().skip(2) {
             let mut chars = symbol.chars();
             let (Some(c), None) = (chars.next(), chars.next()) else {
-                return Err(invalid(format!(
+                return Err(format!(
                     "symbols[{i}] = {symbol:?} is not a single character"
-                )));
+                ));
             };
             if characters.contains(&c) {
-                return Err(invalid(format!("symbols[{i}] = {symbol:?} appears twice")));
+                return Err(format!("symbols[{i}] = {symbol:?} appears twice"));
             }
             characters.push(c);
         }
@@ -553,9 +558,11 @@ impl SymbolTrack {
         if let Some(problem) = word.problem() {
             return Err(problem);
         }
-        let frame_of = |seconds: f64| (seconds * self.fps).floor() as usize;
         let span = SymbolSpan {
-            frames: (frame_of(word.start), frame_of(word.end)),
+            frames: (
+                self.first_frame(word),
+                (word.end * self.fps).floor() as usize,
+            ),
             symbols: vocabulary.encode(&word.word),
         };
         if span.frames.0 < span.frames.1 && !span.symbols.is_empty() {
@@ -563,6 +570,31 @@ impl SymbolTrack {
             self.spans.insert(at, span);
         }
         Ok(())
+    }
+
+    /// Forgets the words that end at or before `frame`: frames before it
+    /// will not be asked for again.
+    pub fn forget_before(&mut self, frame: usize) {
+        self.spans.retain(|s| s.frames.1 > frame);
+    }
+
+    /// Words held (those that cover at least one frame).
+    pub fn len(&self) -> usize {
+        self.spans.len()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.spans.is_empty()
+    }
+
+    /// Words that start at or after `frame`.
+    pub fn starting_from(&self, frame: usize) -> usize {
+        self.spans.iter().filter(|s| s.frames.0 >= frame).count()
+    }
+
+    /// The first frame of `word` on this track's clock.
+    pub fn first_frame(&self, word: &WordSpan) -> usize {
+        (word.start * self.fps).floor() as usize
     }
 
     /// The symbols of `frames`, PAD where no word lies.

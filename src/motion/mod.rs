@@ -3,12 +3,14 @@
 //! rotation vector per joint).
 
 pub mod bvh;
+pub mod codec;
 pub mod kinematics;
 pub mod pose;
 pub mod rotation;
 pub mod skeleton;
 
 pub use bvh::Motion;
+pub use codec::PoseCodec;
 pub use skeleton::{Channel, Joint, Skeleton};
 
 use std::path::Path;

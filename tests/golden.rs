@@ -1,0 +1,211 @@
+//! The Rust streaming core against the PyTorch reference inference: golden
+//! files written by `python -m recell_train.infer --golden` with the default
+//! bundle (tests/data/golden/default/<case>/{features,latents,poses}.npy).
+//!
+//! Two comparisons, because the model is auto-regressive:
+//! - on PyTorch's own inputs (its features, and its previous latent at each
+//!   step), tract's graphs and the Rust decoding give PyTorch's latents and
+//!   poses within 1e-4: the same functions;
+//! - running freely over the whole clip (each side feeding back its own
+//!   latents), rounding differences are amplified by the model. PyTorch in
+//!   float32 is itself 6.2e-5 away from PyTorch in float64 on mary's poses;
+//!   tract's float32 kernels (rational tanh and sigmoid fits) are further,
+//!   so the bound here is FREE_RUNNING_TOLERANCE (see benches/BENCHMARKS.md
+//!   for the measured values).
+
+use std::path::Path;
+use std::sync::{Arc, OnceLock};
+
+use recell::array::Matrix;
+use recell::audio::read_wav;
+use recell::features::SpeechFeatures;
+use recell::model::Model;
+use recell::model::decode::{OverlapAverage, SmoothingStream};
+use recell::stream::{RotationFormat, generate};
+use recell::text::read_transcript;
+
+/// Any pose channel (root position in cm, rotation vectors in radians).
+const SAME_INPUTS_TOLERANCE: f32 = 1e-4;
+const FREE_RUNNING_TOLERANCE: f32 = 2e-3;
+
+struct Case {
+    name: &'static str,
+    audio: &'static str,
+    words: Option<&'static str>,
+}
+
+const MARY: Case = Case {
+    name: "mary_with_words",
+    audio: "tests/data/speech/mary.wav",
+    words: Some("tests/data/speech/mary.TextGrid"),
+};
+const BOBBY: Case = Case {
+    name: "bobby_audio_only",
+    audio: "tests/data/speech/bobby.wav",
+    words: None,
+};
+
+fn model() -> Arc<Model> {
+    static MODEL: OnceLock<Arc<Model>> = OnceLock::new();
+    MODEL
+        .get_or_init(|| Arc::new(Model::load(Path::new("models/default"), &[1, 8]).unwrap()))
+        .clone()
+}
+
+fn golden(case: &Case, name: &str) -> Matrix {
+    let dir = Path::new("tests/data/golden/default").join(case.name);
+    Matrix::read_npy(&dir.join(format!("{name}.npy"))).unwrap()
+}
+
+fn largest_difference(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}
+
+/// Rust's features of the recording, with the transcript flag column, are
+/// PyTorch's input exactly.
+fn features_match(case: &Case) {
+    let model = model();
+    let bundle = &model.bundle;
+    let pcm = read_wav(Path::new(case.audio)).unwrap();
+    let words = case.words.map(|w| read_transcript(Path::new(w)).unwrap());
+    let features = SpeechFeatures::new(bundle.audio.clone(), bundle.vocabulary.clone())
+        .unwrap()
+        .compute(&pcm, words.as_deref().unwrap_or(&[]))
+        .unwrap();
+    let expected = golden(case, "features");
+    assert_eq!(features.rows(), expected.rows());
+    for row in 0..features.rows() {
+        let flag = expected.row(row)[bundle.input.transcript_flag];
+        assert_eq!(flag, if case.words.is_some() { 1.0 } else { 0.0 });
+        assert_eq!(
+            features.row(row),
+            &expected.row(row)[..features.cols()],
+            "row {row}"
+        );
+    }
+}
+
+fn same_inputs(case: &Case) {
+    let model = model();
+    let b = &model.bundle;
+    let features = golden(case, "features");
+    let latents = golden(case, "latents");
+    let mut inference = model.inference().unwrap();
+    let frames = features.rows();
+    let width = features.cols();
+    let mut padded = vec![0.0; (b.past + frames + b.future) * width];
+    padded[b.past * width..(b.past + frames) * width].copy_from_slice(features.as_slice());
+    let mut encoded = Vec::new();
+    inference
+        .encode(&padded, b.past + frames + b.future, &mut encoded)
+        .unwrap();
+    let e = b.encoding_size;
+    let mut worst_latent = 0.0f32;
+    for t in 0..latents.rows() {
+        let past = &encoded[t * e..(t + b.past + 1) * e];
+        let future: Vec<f32> = (t + b.past..=t + b.past + b.future)
+            .rev()
+            .flat_map(|f| encoded[f * e..(f + 1) * e].to_vec())
+            .collect();
+        let previous = if t == 0 {
+            vec![0.0; b.latent_size]
+        } else {
+            latents.row(t - 1).to_vec()
+        };
+        let mut latent = Vec::new();
+        inference
+            .step(past, &future, &previous, 1, &mut latent)
+            .unwrap();
+        worst_latent = worst_latent.max(largest_difference(&latent, latents.row(t)));
+    }
+    let mut decoded = Vec::new();
+    inference
+        .decode(latents.as_slice(), latents.rows(), &mut decoded)
+        .unwrap();
+    let poses = decode_poses(&model, &decoded, latents.rows());
+    let expected = golden(case, "poses");
+    let worst_pose = (0..expected.rows())
+        .map(|f| largest_difference(&poses[f], expected.row(f)))
+        .fold(0.0, f32::max);
+    println!(
+        "{}: on PyTorch's inputs, latents within {worst_latent:.2e}, poses within {worst_pose:.2e}",
+        case.name
+    );
+    assert!(worst_latent < SAME_INPUTS_TOLERANCE && worst_pose < SAME_INPUTS_TOLERANCE);
+}
+
+/// Overlap average, smoothing and de-normalisation of a whole clip's
+/// decodings, through the same streaming parts a session uses.
+fn decode_poses(model: &Model, decoded: &[f32], latents: usize) -> Vec<Vec<f32>> {
+    let b = &model.bundle;
+    let mut overlap = OverlapAverage::new(b.codec.kept());
+    let mut smoothing = SmoothingStream::new(b.smoothing.window, b.smoothing.order);
+    let mut smoothed = Vec::new();
+    let per_latent = decoded.len() / latents;
+    let mut units: Vec<Vec<f32>> = decoded
+        .chunks_exact(per_latent)
+        .map(|d| overlap.push(d))
+        .collect();
+    units.extend(overlap.finish());
+    for unit in units {
+        smoothed.extend(smoothing.push(unit));
+    }
+    smoothed.extend(smoothing.finish());
+    smoothed
+        .into_iter()
+        .map(|unit| {
+            let unit: Vec<f64> = unit.into_iter().map(f64::from).collect();
+            let mut features = vec![0.0; b.codec.channels()];
+            b.codec.decode(&unit, &mut features);
+            features
+        })
+        .collect()
+}
+
+fn free_running(case: &Case) {
+    let pcm = read_wav(Path::new(case.audio)).unwrap();
+    let words = case.words.map(|w| read_transcript(Path::new(w)).unwrap());
+    let generation = generate(&model(), &pcm, words.as_deref(), RotationFormat::Rotvec).unwrap();
+    let expected = golden(case, "poses");
+    assert_eq!(
+        generation.poses.len(),
+        expected.rows(),
+        "{}: frames",
+        case.name
+    );
+    let mut worst = (0.0f32, 0);
+    for (pose, frame) in generation.poses.iter().zip(0..) {
+        assert_eq!(pose.frame, frame as u64);
+        let d = largest_difference(&pose.features, expected.row(frame));
+        if d > worst.0 {
+            worst = (d, frame);
+        }
+    }
+    println!(
+        "{}: running freely, poses within {:.2e} (largest at frame {})",
+        case.name, worst.0, worst.1
+    );
+    assert!(worst.0 < FREE_RUNNING_TOLERANCE, "{}: {worst:?}", case.name);
+}
+
+#[test]
+fn features_are_pytorchs_input() {
+    features_match(&MARY);
+    features_match(&BOBBY);
+}
+
+#[test]
+fn graphs_and_decoding_match_pytorch_on_its_own_inputs() {
+    same_inputs(&MARY);
+    same_inputs(&BOBBY);
+}
+
+#[test]
+fn whole_clips_match_pytorch_running_freely() {
+    free_running(&MARY);
+    free_running(&BOBBY);
+}
