@@ -3,6 +3,7 @@
 //! one readable message per failure by `main`.
 
 use std::path::{Path, PathBuf};
+use std::sync::Arc;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -10,11 +11,13 @@ use clap::{Parser, Subcommand};
 use crate::array::Matrix;
 use crate::audio::{MfccConfig, read_wav};
 use crate::dataset::{self, Progress};
-use crate::error::FileError;
+use crate::error::{FileError, create_file};
 use crate::features::SpeechFeatures;
+use crate::model::{Model, default_bundle_dir};
 use crate::motion::kinematics::joint_positions;
 use crate::motion::pose::{frame_from_pose_features, pose_feature_count};
 use crate::motion::{Motion, load_skeleton};
+use crate::stream::{self, Pose, RotationFormat};
 use crate::text::{Vocabulary, WordSpan, read_transcript};
 
 #[derive(Debug, Parser)]
@@ -94,6 +97,31 @@ pub enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Generate the poses of a recording offline with a model bundle: a BVH
+    /// on the bundle's skeleton, or JSON lines (one `pose` message per frame,
+    /// exactly as the server sends them). The same code as a live stream,
+    /// fed all at once.
+    Generate {
+        /// The recording: a WAV file (any rate, any channel count).
+        audio: PathBuf,
+        /// Word timings (.tsv or .TextGrid). Without them the model is told
+        /// there is no transcript.
+        #[arg(long, env = "RECELL_WORDS")]
+        words: Option<PathBuf>,
+        /// The model bundle folder. Default: the default model (models/default
+        /// beside the binary or in the source tree).
+        #[arg(long, env = "RECELL_BUNDLE")]
+        bundle: Option<PathBuf>,
+        /// Output format; by default, jsonl for a .jsonl file, else bvh.
+        #[arg(long, value_enum)]
+        format: Option<OutputFormat>,
+        /// Rotation format of the JSON lines.
+        #[arg(long, default_value = "euler_zxy_deg", value_parser = parse_rotation)]
+        rotation: RotationFormat,
+        /// Where to write the poses.
+        #[arg(short, long)]
+        output: PathBuf,
+    },
     /// Compute world joint positions of every frame of a BVH file (forward
     /// kinematics) and write them as a float32 .npy of shape (frames, 3 x joints):
     /// x, y, z of each joint in the file's joint order, in the file's units.
@@ -135,7 +163,106 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             bvh_write(&skeleton, &frames, fps, &output)
         }
         Command::Positions { file, output } => positions(&file, &output),
+        Command::Generate {
+            audio,
+            words,
+            bundle,
+            format,
+            rotation,
+            output,
+        } => {
+            let format = format.unwrap_or(OutputFormat::for_path(&output));
+            let input = GenerateInput {
+                audio: &audio,
+                words: words.as_deref(),
+                bundle: bundle.as_deref(),
+            };
+            generate_poses(&input, format, rotation, &output)
+        }
     }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum OutputFormat {
+    Bvh,
+    Jsonl,
+}
+
+impl OutputFormat {
+    fn for_path(path: &Path) -> Self {
+        let jsonl = path
+            .extension()
+            .is_some_and(|e| e.eq_ignore_ascii_case("jsonl"));
+        if jsonl { Self::Jsonl } else { Self::Bvh }
+    }
+}
+
+fn parse_rotation(name: &str) -> Result<RotationFormat, String> {
+    RotationFormat::parse(name).ok_or_else(|| {
+        let known: Vec<&str> = RotationFormat::ALL.iter().map(|f| f.name()).collect();
+        format!(
+            "unknown rotation format {name:?}; expected one of {}",
+            known.join(", ")
+        )
+    })
+}
+
+struct GenerateInput<'a> {
+    audio: &'a Path,
+    words: Option<&'a Path>,
+    bundle: Option<&'a Path>,
+}
+
+fn generate_poses(
+    input: &GenerateInput,
+    format: OutputFormat,
+    rotation: RotationFormat,
+    output: &Path,
+) -> anyhow::Result<()> {
+    let bundle_dir = match input.bundle {
+        Some(dir) => dir.to_path_buf(),
+        None => default_bundle_dir()?,
+    };
+    let model = Arc::new(Model::load(&bundle_dir, &[1])?);
+    let words = input.words.map(read_transcript).transpose()?;
+    let pcm = read_wav(input.audio)?;
+    let generation = stream::generate(&model, &pcm, words.as_deref(), rotation)
+        .with_context(|| format!("generating poses for {}", input.audio.display()))?;
+    for warning in &generation.warnings {
+        eprintln!("warning ({}): {}", warning.code.name(), warning.message);
+    }
+    match format {
+        OutputFormat::Bvh => {
+            let skeleton = model.bundle.skeleton.clone();
+            let frames = generation
+                .poses
+                .iter()
+                .flat_map(|p| frame_from_pose_features(&skeleton, &p.features))
+                .collect();
+            Motion::new(skeleton, 1.0 / model.bundle.fps, frames).write(output)?;
+        }
+        OutputFormat::Jsonl => write_jsonl(&generation.poses, output)?,
+    }
+    eprintln!(
+        "{}: {:.2} s of audio -> {} frames at {} fps ({}) in {}",
+        input.audio.display(),
+        generation.summary.audio_seconds,
+        generation.summary.frames,
+        model.bundle.fps,
+        model.bundle.name,
+        output.display()
+    );
+    Ok(())
+}
+
+fn write_jsonl(poses: &[Pose], output: &Path) -> Result<(), FileError> {
+    use std::io::Write;
+    let mut out = create_file(output)?;
+    poses
+        .iter()
+        .try_for_each(|pose| writeln!(out, "{}", pose.to_json()))
+        .and_then(|()| out.flush())
+        .map_err(|e| FileError::io(output, e))
 }
 
 fn features(

@@ -621,3 +621,114 @@ fn unwritable_outputs_are_named() {
         "{message}"
     );
 }
+
+#[test]
+fn generate_writes_a_bvh_and_json_lines_of_the_same_frames() {
+    let dir = tempfile::tempdir().unwrap();
+    let bvh = dir.path().join("mary.bvh");
+    let jsonl = dir.path().join("mary.jsonl");
+    for out in [&bvh, &jsonl] {
+        let output = recell(&[
+            "generate",
+            MARY_WAV,
+            "--words",
+            MARY_WORDS,
+            "-o",
+            path_str(out),
+        ]);
+        assert!(output.status.success(), "{}", stderr(&output));
+        assert!(
+            stderr(&output).contains("56 frames at 30 fps"),
+            "{}",
+            stderr(&output)
+        );
+    }
+    let motion = Motion::read(&bvh).unwrap();
+    let rest = Motion::read(Path::new(GENEA_REST)).unwrap();
+    assert!(motion.skeleton.same_hierarchy(&rest.skeleton));
+    assert_eq!(motion.frame_count(), 56);
+    assert!((motion.fps() - 30.0).abs() < 1e-9);
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(&jsonl)
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str(l).unwrap())
+        .collect();
+    assert_eq!(lines.len(), 56);
+    for (frame, line) in lines.iter().enumerate() {
+        assert_eq!(line["type"], "pose");
+        assert_eq!(line["frame"], frame);
+        assert_eq!(line["rotations"].as_array().unwrap().len(), 83);
+        // The BVH's root channels (position, then Z X Y rotation) are the
+        // line's root and first rotation, to the BVH's six decimals.
+        let channels = motion.frame(frame);
+        let root = line["root"].as_array().unwrap();
+        let zxy = line["rotations"][0].as_array().unwrap();
+        for (value, expected) in root.iter().chain(zxy).zip(channels) {
+            assert!(
+                (value.as_f64().unwrap() - expected).abs() < 1e-5,
+                "frame {frame}"
+            );
+        }
+    }
+}
+
+#[test]
+fn generate_rotation_formats_and_bad_input() {
+    let dir = tempfile::tempdir().unwrap();
+    let out = dir.path().join("b.jsonl");
+    let output = recell(&[
+        "generate",
+        BOBBY_WAV,
+        "--rotation",
+        "quat_xyzw",
+        "-o",
+        path_str(&out),
+    ]);
+    assert!(output.status.success(), "{}", stderr(&output));
+    let first: serde_json::Value = serde_json::from_str(
+        std::fs::read_to_string(&out)
+            .unwrap()
+            .lines()
+            .next()
+            .unwrap(),
+    )
+    .unwrap();
+    assert_eq!(first["rotations"][5].as_array().unwrap().len(), 4);
+
+    let message = failure(&[
+        "generate",
+        BOBBY_WAV,
+        "--rotation",
+        "euler",
+        "-o",
+        path_str(&out),
+    ]);
+    assert!(
+        message.contains("unknown rotation format \"euler\""),
+        "{message}"
+    );
+    let message = failure(&["generate", "no-such.wav", "-o", path_str(&out)]);
+    assert!(message.contains("no-such.wav"), "{message}");
+    let message = failure(&[
+        "generate",
+        BOBBY_WAV,
+        "--bundle",
+        "no/such/bundle",
+        "-o",
+        path_str(&out),
+    ]);
+    assert!(message.contains("no/such/bundle"), "{message}");
+    let words = write(dir.path(), "bad.tsv", b"0.5\t0.2\thello\n");
+    let message = failure(&[
+        "generate",
+        BOBBY_WAV,
+        "--words",
+        path_str(&words),
+        "-o",
+        path_str(&out),
+    ]);
+    assert!(
+        message.contains("bad.tsv") || message.contains("word 0"),
+        "{message}"
+    );
+}

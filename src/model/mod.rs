@@ -9,7 +9,7 @@ pub mod bundle;
 pub mod decode;
 pub mod graphs;
 
-use std::path::Path;
+use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 pub use bundle::Bundle;
@@ -19,6 +19,36 @@ use crate::error::DisplayPath;
 
 /// Batch sizes planned when none are asked for: powers of two up to 128.
 pub const DEFAULT_BATCH_SIZES: [usize; 8] = [1, 2, 4, 8, 16, 32, 64, 128];
+
+/// Where the default model is looked for, in order: `models/default` beside
+/// the binary (an installed recell), then in the source tree it was built
+/// from.
+pub fn default_bundle_candidates() -> Vec<PathBuf> {
+    let beside_binary = std::env::current_exe()
+        .ok()
+        .and_then(|exe| exe.parent().map(|dir| dir.join("models/default")));
+    let source_tree = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default");
+    beside_binary.into_iter().chain([source_tree]).collect()
+}
+
+/// The first default bundle folder that holds a bundle.json.
+pub fn default_bundle_dir() -> Result<PathBuf, ModelError> {
+    let candidates = default_bundle_candidates();
+    candidates
+        .iter()
+        .find(|dir| dir.join("bundle.json").is_file())
+        .cloned()
+        .ok_or_else(|| {
+            let tried: Vec<String> = candidates.iter().map(|c| c.display().to_string()).collect();
+            ModelError::bundle(
+                Path::new("default"),
+                format!(
+                    "not found (looked in {}); name one with --bundle",
+                    tried.join(", ")
+                ),
+            )
+        })
+}
 
 #[derive(Debug, thiserror::Error)]
 pub enum ModelError {
@@ -216,5 +246,26 @@ mod tests {
                 .unwrap();
             assert_eq!(alone, take(&together, b.latent_size), "row {row}");
         }
+    }
+
+    /// tract's GRU would carry its hidden state into the next call on a
+    /// reused state; with the reset, a call depends on its inputs alone.
+    #[test]
+    fn the_same_input_twice_on_one_state_gives_the_same_output() {
+        let model = default_model();
+        let b = &model.bundle;
+        let mut inference = model.inference().unwrap();
+        let window = (b.past + 1) * b.encoding_size;
+        let (past, future) = (noise(window, 7), noise(window, 8));
+        let previous = noise(b.latent_size, 9);
+        let mut first = Vec::new();
+        let mut second = Vec::new();
+        inference
+            .step(&past, &future, &previous, 1, &mut first)
+            .unwrap();
+        inference
+            .step(&past, &future, &previous, 1, &mut second)
+            .unwrap();
+        assert_eq!(first, second);
     }
 }
