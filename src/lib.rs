@@ -12,6 +12,7 @@ pub mod array;
 pub mod audio;
 pub mod cli;
 pub mod dataset;
+pub mod engine;
 pub mod error;
 pub mod features;
 pub mod model;

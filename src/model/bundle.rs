@@ -199,6 +199,15 @@ impl Bundle {
         self.future + self.smoothing.window / 2
     }
 
+    /// Frames between a frame's own audio and its pose: the pose of frame t
+    /// can be computed once the audio up to the end of frame t +
+    /// latency_frames is in (the lookahead, plus any reach of the MFCC
+    /// window past the end of its frame).
+    pub fn latency_frames(&self) -> usize {
+        let mfcc_reach = (self.audio.n_fft / 2).saturating_sub(self.audio.hop_length);
+        self.lookahead_frames() + mfcc_reach.div_ceil(self.audio.hop_length)
+    }
+
     pub fn graph_path(&self, spec: &GraphSpec) -> PathBuf {
         self.dir.join(&spec.file)
     }

@@ -196,9 +196,7 @@ impl Session {
     /// can be computed once the audio up to the end of frame t +
     /// latency_frames is in.
     pub fn latency_frames(&self) -> usize {
-        let bundle = &self.model.bundle;
-        let mfcc_reach = (bundle.audio.n_fft / 2).saturating_sub(bundle.audio.hop_length);
-        bundle.lookahead_frames() + mfcc_reach.div_ceil(bundle.audio.hop_length)
+        self.model.bundle.latency_frames()
     }
 
     /// Mono samples at the declared rate. NaN and infinite samples are read

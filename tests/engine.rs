@@ -1,0 +1,110 @@
+//! The engine's threads run many sessions as batches; each session's events
+//! equal offline generation of its input, whoever joins or leaves meanwhile.
+
+use std::path::Path;
+use std::sync::Arc;
+use std::sync::mpsc::{self, Receiver};
+
+use recell::audio::{Pcm, read_wav};
+use recell::engine::{Engine, Event, SessionFailure};
+use recell::model::Model;
+use recell::stream::{Pose, RotationFormat, SessionError, SessionOptions, generate};
+
+fn model() -> Arc<Model> {
+    Arc::new(Model::load(Path::new("models/default"), &[1, 2, 4, 8]).unwrap())
+}
+
+fn recording(rate: u32) -> Pcm {
+    let mary = read_wav(Path::new("tests/data/speech/mary.wav")).unwrap();
+    Pcm {
+        sample_rate: rate,
+        samples: mary.samples,
+    }
+}
+
+/// Poses until `End`; panics on anything else.
+fn collect(events: &Receiver<Event>) -> Vec<Pose> {
+    let mut poses = Vec::new();
+    loop {
+        match events.recv().unwrap() {
+            Event::Pose(pose) => poses.push(pose),
+            Event::Warning(w) => panic!("unexpected warning {w:?}"),
+            Event::End(summary) => {
+                assert_eq!(summary.frames, poses.len() as u64);
+                return poses;
+            }
+            Event::Failed(f) => panic!("session failed: {f}"),
+        }
+    }
+}
+
+#[test]
+fn sessions_joining_and_leaving_do_not_disturb_each_other() {
+    let model = model();
+    let engine = Engine::start(model.clone(), 1).unwrap();
+    let rates = [48000, 16000, 44100, 24000, 22050, 8000];
+    let inputs: Vec<Pcm> = rates.into_iter().map(recording).collect();
+    let mut running = Vec::new();
+    // Each session opens after the previous one has sent some audio; one
+    // extra session is dropped half-way, and one ends with bad input.
+    let (quitter_sink, quitter_events) = mpsc::channel();
+    let quitter = engine
+        .open(SessionOptions::new(48000, false), quitter_sink)
+        .unwrap();
+    let (bad_sink, bad_events) = mpsc::channel();
+    let bad = engine
+        .open(SessionOptions::new(16000, false), bad_sink)
+        .unwrap();
+    for (index, pcm) in inputs.iter().enumerate() {
+        let (sink, events) = mpsc::channel();
+        let handle = engine
+            .open(SessionOptions::new(pcm.sample_rate, false), sink)
+            .unwrap();
+        running.push((index, handle, events, 0usize));
+        for (input, handle, _, sent) in &mut running {
+            let chunk = 700 + 300 * index;
+            let samples = &inputs[*input].samples;
+            let end = (*sent + chunk * 20).min(samples.len());
+            for piece in samples[*sent..end].chunks(chunk) {
+                handle.push_audio(piece.to_vec());
+            }
+            *sent = end;
+        }
+        if index == 2 {
+            quitter.push_audio(inputs[0].samples[..20000].to_vec());
+            bad.add_words(vec![]);
+        }
+    }
+    drop(quitter);
+    bad.add_words(vec![recell::text::WordSpan {
+        word: "no".into(),
+        start: 0.0,
+        end: 0.1,
+    }]);
+    for (input, handle, _, sent) in &mut running {
+        let samples = &inputs[*input].samples;
+        handle.push_audio(samples[*sent..].to_vec());
+        handle.finish();
+    }
+    for (input, handle, events, _) in &running {
+        let pcm = &inputs[*input];
+        let alone = generate(&model, pcm, None, RotationFormat::default()).unwrap();
+        let poses = collect(events);
+        assert_eq!(poses.len(), alone.poses.len());
+        assert!(
+            poses == alone.poses,
+            "session {} differs from offline",
+            handle.id()
+        );
+    }
+    // The dropped session's events stop; the bad one failed with its reason.
+    assert!(
+        quitter_events
+            .iter()
+            .all(|e| matches!(e, Event::Pose(_) | Event::Warning(_)))
+    );
+    match bad_events.recv().unwrap() {
+        Event::Failed(SessionFailure::Input(SessionError::WordsWithoutTranscript)) => {}
+        other => panic!("{other:?}"),
+    }
+}
