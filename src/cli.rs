@@ -122,6 +122,23 @@ pub enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Measure inference on one thread: per-tick time of the graphs and of
+    /// the whole session pipeline at each batch size, and the real-time
+    /// sessions per core that follow (benches/BENCHMARKS.md).
+    Bench {
+        /// The model bundle folder. Default: the default model.
+        #[arg(long, env = "RECELL_BUNDLE")]
+        bundle: Option<PathBuf>,
+        /// Speech to feed the pipeline measurement (a WAV file).
+        #[arg(long, default_value = "tests/data/speech/mary.wav")]
+        speech: PathBuf,
+        /// Batch sizes to measure, comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,8,32,64,128")]
+        batches: Vec<usize>,
+        /// Seconds of measurement per batch size and kind.
+        #[arg(long, default_value_t = 3.0)]
+        seconds: f64,
+    },
     /// Compute world joint positions of every frame of a BVH file (forward
     /// kinematics) and write them as a float32 .npy of shape (frames, 3 x joints):
     /// x, y, z of each joint in the file's joint order, in the file's units.
@@ -163,6 +180,12 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             bvh_write(&skeleton, &frames, fps, &output)
         }
         Command::Positions { file, output } => positions(&file, &output),
+        Command::Bench {
+            bundle,
+            speech,
+            batches,
+            seconds,
+        } => bench(bundle.as_deref(), &speech, &batches, seconds),
         Command::Generate {
             audio,
             words,
@@ -253,6 +276,36 @@ fn generate_poses(
         output.display()
     );
     Ok(())
+}
+
+fn bench(bundle: Option<&Path>, speech: &Path, batches: &[usize], seconds: f64) -> anyhow::Result<()> {
+    anyhow::ensure!(
+        seconds.is_finite() && seconds > 0.0,
+        "--seconds must be a positive number, not {seconds}"
+    );
+    anyhow::ensure!(
+        !batches.is_empty() && !batches.contains(&0),
+        "--batches must be positive numbers, not {batches:?}"
+    );
+    let bundle_dir = match bundle {
+        Some(dir) => dir.to_path_buf(),
+        None => default_bundle_dir()?,
+    };
+    let model = Arc::new(Model::load(&bundle_dir, batches)?);
+    let speech = read_wav(speech)?;
+    let budget = std::time::Duration::from_secs_f64(seconds);
+    let mut rows = Vec::new();
+    for &batch in batches {
+        let graphs = crate::bench::graphs(&model, batch, budget)?;
+        let pipeline = crate::bench::pipeline(&model, &speech, batch, budget)?;
+        eprintln!(
+            "batch {batch}: graphs {:.0} sessions/core, pipeline {:.0} sessions/core",
+            graphs.sessions_per_core(model.bundle.fps),
+            pipeline.sessions_per_core(model.bundle.fps)
+        );
+        rows.push((graphs, pipeline));
+    }
+    print_stdout(&crate::bench::table(model.bundle.fps, &rows))
 }
 
 fn write_jsonl(poses: &[Pose], output: &Path) -> Result<(), FileError> {

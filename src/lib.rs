@@ -9,6 +9,7 @@
 //! pure; nothing here knows about threads, sockets or clocks.
 
 pub mod array;
+pub mod bench;
 pub mod audio;
 pub mod cli;
 pub mod dataset;
