@@ -14,6 +14,7 @@ Usage: python benches/onnxruntime_bench.py [--bundle models/default]
 from __future__ import annotations
 
 import argparse
+import json
 import sys
 import tempfile
 import time
@@ -96,9 +97,10 @@ def check_naive(naive, ours: dict, width: int, latent: int) -> float:
     window = rng.normal(size=(1, WINDOW, width)).astype(np.float32)
     previous = rng.normal(size=(1, latent)).astype(np.float32)
     encoded = ours["frame_encoder"].run(None, {"frame": window[0]})[0]
+    gates = encoded.shape[1] // 2  # [forward | backward] input projections
     inputs = {
-        "past": encoded[None, :HALF],
-        "future_reversed": encoded[PAST:][::-1][None].copy(),
+        "past": encoded[None, :HALF, :gates],
+        "future_reversed": encoded[PAST:, gates:][::-1][None].copy(),
         "previous": previous,
     }
     expected = ours["step"].run(None, inputs)[0]
@@ -128,7 +130,10 @@ def main() -> None:
     trained = Trained.load(args.bundle / "weights.pt")
     width = trained.weights["feature_width"]
     latent = trained.recell.latent
-    hidden = trained.recell.gru_forward.hidden_size
+    step_inputs = {
+        t["name"]: t["shape"][1:]
+        for t in json.loads((args.bundle / "bundle.json").read_text())["graphs"]["step"]["inputs"]
+    }
     fps = 30.0
     ours = {name: session(args.bundle / f"{name}.onnx") for name in ("frame_encoder", "step", "decoder")}
     rng = np.random.default_rng(1)
@@ -147,8 +152,8 @@ def main() -> None:
         print(row("(a) naive: bidirectional GRU over 61 frames", 1, samples, fps))
     for batch in batches:
         frame = rng.normal(size=(batch, width)).astype(np.float32)
-        past = rng.normal(size=(batch, HALF, hidden)).astype(np.float32)
-        future = rng.normal(size=(batch, HALF, hidden)).astype(np.float32)
+        past = rng.normal(size=(batch, *step_inputs["past"])).astype(np.float32)
+        future = rng.normal(size=(batch, *step_inputs["future_reversed"])).astype(np.float32)
         prev = rng.normal(size=(batch, latent)).astype(np.float32)
 
         tick = engine_tick(

@@ -85,9 +85,8 @@ pub fn graphs(model: &Model, batch: usize, budget: Duration) -> Result<BatchTimi
     let b = &model.bundle;
     let mut inference = model.inference()?;
     let frames = filler(batch * b.input.width, 1);
-    let window = (b.past + 1) * b.encoding_size;
-    let past = filler(batch * window, 2);
-    let future = filler(batch * window, 3);
+    let past = filler(batch * (b.past + 1) * b.encoding.past, 2);
+    let future = filler(batch * (b.future + 1) * b.encoding.future, 3);
     let previous = filler(batch * b.latent_size, 4);
     let mut out = Vec::new();
     let samples = time_ticks(budget, || {
@@ -114,11 +113,18 @@ pub fn pipeline(
     let mut inference = model.inference()?;
     let per_frame = (speech.sample_rate as f64 / model.bundle.fps).round() as usize;
     let mut sessions: Vec<Session> = (0..batch)
-        .map(|_| Session::new(model.clone(), SessionOptions::new(speech.sample_rate, false)))
+        .map(|_| {
+            Session::new(
+                model.clone(),
+                SessionOptions::new(speech.sample_rate, false),
+            )
+        })
         .collect::<Result<_, _>>()
         .map_err(|e| ModelError::run("pipeline", e))?;
     let length = speech.samples.len();
-    let mut cursors: Vec<usize> = (0..batch).map(|i| (i * 7919 * per_frame) % length).collect();
+    let mut cursors: Vec<usize> = (0..batch)
+        .map(|i| (i * 7919 * per_frame) % length)
+        .collect();
     let mut batcher = Batcher::default();
     let mut feed = |sessions: &mut Vec<Session>| {
         for (session, cursor) in sessions.iter_mut().zip(&mut cursors) {

@@ -278,7 +278,12 @@ fn generate_poses(
     Ok(())
 }
 
-fn bench(bundle: Option<&Path>, speech: &Path, batches: &[usize], seconds: f64) -> anyhow::Result<()> {
+fn bench(
+    bundle: Option<&Path>,
+    speech: &Path,
+    batches: &[usize],
+    seconds: f64,
+) -> anyhow::Result<()> {
     anyhow::ensure!(
         seconds.is_finite() && seconds > 0.0,
         "--seconds must be a positive number, not {seconds}"

@@ -9,8 +9,8 @@
 //! pure; nothing here knows about threads, sockets or clocks.
 
 pub mod array;
-pub mod bench;
 pub mod audio;
+pub mod bench;
 pub mod cli;
 pub mod dataset;
 pub mod engine;

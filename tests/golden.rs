@@ -103,13 +103,16 @@ fn same_inputs(case: &Case) {
     inference
         .encode(&padded, b.past + frames + b.future, &mut encoded)
         .unwrap();
-    let e = b.encoding_size;
+    let layout = b.encoding;
+    let frame = |f: usize| &encoded[f * layout.size..(f + 1) * layout.size];
     let mut worst_latent = 0.0f32;
     for t in 0..latents.rows() {
-        let past = &encoded[t * e..(t + b.past + 1) * e];
+        let past: Vec<f32> = (t..=t + b.past)
+            .flat_map(|f| frame(f)[..layout.past].to_vec())
+            .collect();
         let future: Vec<f32> = (t + b.past..=t + b.past + b.future)
             .rev()
-            .flat_map(|f| encoded[f * e..(f + 1) * e].to_vec())
+            .flat_map(|f| frame(f)[layout.size - layout.future..].to_vec())
             .collect();
         let previous = if t == 0 {
             vec![0.0; b.latent_size]
@@ -118,7 +121,7 @@ fn same_inputs(case: &Case) {
         };
         let mut latent = Vec::new();
         inference
-            .step(past, &future, &previous, 1, &mut latent)
+            .step(&past, &future, &previous, 1, &mut latent)
             .unwrap();
         worst_latent = worst_latent.max(largest_difference(&latent, latents.row(t)));
     }

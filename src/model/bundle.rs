@@ -43,8 +43,7 @@ pub struct Bundle {
     pub past: usize,
     pub future: usize,
     pub latent_size: usize,
-    /// Width of one encoded frame (the frame encoder's output).
-    pub encoding_size: usize,
+    pub encoding: EncodingLayout,
     pub poses_per_latent: usize,
     pub smoothing: Smoothing,
     pub skeleton: Skeleton,
@@ -63,6 +62,18 @@ pub struct InputLayout {
     pub text: Range<usize>,
     /// The column that is 1 when the client supplies a transcript.
     pub transcript_flag: usize,
+}
+
+/// One encoded frame (the frame encoder's output) and the parts of it that
+/// the step's windows take: the past window the first `past` values of each
+/// frame, the future window the last `future` values. (A frame encoder that
+/// also applies both GRUs' input weights gives [forward | backward]
+/// projections; one that does not gives one encoding both windows take.)
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct EncodingLayout {
+    pub size: usize,
+    pub past: usize,
+    pub future: usize,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -257,7 +268,7 @@ impl BundleJson {
         let skeleton = Skeleton::from_json(&self.skeleton.to_string())
             .map_err(|e| format!("bundle.json field skeleton: {}", e.message))?;
         let codec = self.pose_codec(&skeleton)?;
-        let encoding_size = self.check_graphs(dir, &input, codec.kept())?;
+        let encoding = self.check_graphs(dir, &input, codec.kept())?;
         Ok(Bundle {
             dir: dir.to_path_buf(),
             name: self.name,
@@ -268,7 +279,7 @@ impl BundleJson {
             past: self.window.past,
             future: self.window.future,
             latent_size: self.latent_size,
-            encoding_size,
+            encoding,
             poses_per_latent: POSES_PER_LATENT,
             smoothing,
             skeleton,
@@ -411,21 +422,41 @@ impl BundleJson {
     }
 
     /// Checks the declared tensors against the sizes the rest of the bundle
-    /// implies; returns the encoding width. (The graph files themselves are
-    /// checked against these declarations when they load.)
-    fn check_graphs(&self, dir: &Path, input: &InputLayout, kept: usize) -> Result<usize, String> {
+    /// implies; returns the encoding width and the widths of it that the
+    /// past and future windows take. (The graph files themselves are checked
+    /// against these declarations when they load.)
+    fn check_graphs(
+        &self,
+        dir: &Path,
+        input: &InputLayout,
+        kept: usize,
+    ) -> Result<EncodingLayout, String> {
         let graphs = &self.graphs;
-        let encoding = match graphs.frame_encoder.outputs.as_slice() {
-            [TensorSpec { shape, .. }] => match shape.as_slice() {
-                [Dim::Symbol(_), Dim::Size(width)] => *width,
-                _ => {
-                    return Err(
-                        "graphs.frame_encoder.outputs[0].shape must be [\"batch\", width]".into(),
-                    );
-                }
-            },
-            _ => return Err("graphs.frame_encoder must have exactly one output".into()),
+        let last_dim = |field: &str, spec: &GraphSpec, outputs: bool, index: usize| {
+            let tensors = if outputs { &spec.outputs } else { &spec.inputs };
+            match tensors.get(index).and_then(|t| t.shape.last()) {
+                Some(Dim::Size(width)) => Ok(*width),
+                _ => Err(format!("bundle.json field {field} must end in a size")),
+            }
         };
+        let layout = EncodingLayout {
+            size: last_dim(
+                "graphs.frame_encoder.outputs[0].shape",
+                &graphs.frame_encoder,
+                true,
+                0,
+            )?,
+            past: last_dim("graphs.step.inputs[0].shape", &graphs.step, false, 0)?,
+            future: last_dim("graphs.step.inputs[1].shape", &graphs.step, false, 1)?,
+        };
+        if layout.past > layout.size || layout.future > layout.size {
+            return Err(format!(
+                "bundle.json field graphs.step: the windows take {} and {} values of each \
+                 frame, but the frame encoder gives only {}",
+                layout.past, layout.future, layout.size
+            ));
+        }
+        let (encoding, past_width, future_width) = (layout.size, layout.past, layout.future);
         let (latent, past, future) = (
             self.latent_size,
             self.window.past + 1,
@@ -442,8 +473,8 @@ impl BundleJson {
                 "step",
                 &graphs.step,
                 vec![
-                    (names::PAST, vec![past, encoding]),
-                    (names::FUTURE_REVERSED, vec![future, encoding]),
+                    (names::PAST, vec![past, past_width]),
+                    (names::FUTURE_REVERSED, vec![future, future_width]),
                     (names::PREVIOUS, vec![latent]),
                 ],
                 vec![(names::LATENT, vec![latent])],
@@ -466,7 +497,7 @@ impl BundleJson {
                 ));
             }
         }
-        Ok(encoding)
+        Ok(layout)
     }
 }
 

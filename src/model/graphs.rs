@@ -103,16 +103,31 @@ impl Graph {
 
     /// A state per plan, for one thread to run this graph with.
     pub fn runner(self: &Arc<Self>) -> Result<GraphRunner, ModelError> {
+        let fail = |e| ModelError::run(self.name, e);
         let states = self
             .plans
             .iter()
             .map(|p| TypedSimpleState::new(&p.runnable))
             .collect::<TractResult<Vec<_>>>()
-            .map_err(|e| ModelError::run(self.name, e))?;
+            .map_err(fail)?;
+        let inputs = self
+            .plans
+            .iter()
+            .map(|plan| {
+                self.input_shapes
+                    .iter()
+                    .map(|shape| {
+                        let shape = [&[plan.batch][..], shape].concat();
+                        Tensor::zero::<f32>(&shape).map(Arc::new)
+                    })
+                    .collect::<TractResult<Vec<_>>>()
+            })
+            .collect::<TractResult<Vec<_>>>()
+            .map_err(fail)?;
         Ok(GraphRunner {
             graph: self.clone(),
             states,
-            scratch: Vec::new(),
+            inputs,
         })
     }
 }
@@ -185,11 +200,14 @@ fn plan(
     Ok(Plan { batch, runnable })
 }
 
-/// Runs one graph on one thread, reusing a state per batch size.
+/// Runs one graph on one thread, reusing a state and input tensors per
+/// batch size: a call copies its rows into the plan's input tensors once and
+/// allocates nothing else of its own.
 pub struct GraphRunner {
     graph: Arc<Graph>,
     states: Vec<TypedSimpleState>,
-    scratch: Vec<f32>,
+    /// Per plan, one tensor per input, in spec order.
+    inputs: Vec<Vec<Arc<Tensor>>>,
 }
 
 impl GraphRunner {
@@ -234,18 +252,23 @@ impl GraphRunner {
         out: &mut Vec<f32>,
     ) -> TractResult<()> {
         let graph = &self.graph;
-        let batch = graph.plans[plan_index].batch;
-        let mut tensors: TVec<TValue> = tvec![TValue::from(Tensor::default()); inputs.len()];
+        let mut values: TVec<TValue> = tvec![TValue::from(Tensor::default()); inputs.len()];
         for (index, input) in inputs.iter().enumerate() {
             let row = graph.input_rows[index];
-            self.scratch.clear();
-            self.scratch
-                .extend_from_slice(&input[rows.start * row..rows.end * row]);
-            self.scratch.resize(batch * row, 0.0);
-            let shape = [&[batch][..], &graph.input_shapes[index]].concat();
-            tensors[graph.input_order[index]] = Tensor::from_shape(&shape, &self.scratch)?.into();
+            let slot = &mut self.inputs[plan_index][index];
+            if Arc::get_mut(slot).is_none() {
+                // tract still holds the previous call's input: start afresh.
+                *slot = Arc::new(Tensor::zero::<f32>(slot.shape())?);
+            }
+            let tensor = Arc::get_mut(slot).expect("the only reference");
+            let mut view = tensor.try_as_plain_ram_mut()?;
+            let values_in = view.as_slice_mut::<f32>()?;
+            let given = rows.len() * row;
+            values_in[..given].copy_from_slice(&input[rows.start * row..rows.end * row]);
+            values_in[given..].fill(0.0);
+            values[graph.input_order[index]] = TValue::from_const(slot.clone());
         }
-        let outputs = self.states[plan_index].run(tensors)?;
+        let outputs = self.states[plan_index].run(values)?;
         let view = outputs[0].try_as_plain_ram()?;
         let values = view.as_slice::<f32>()?;
         out.extend_from_slice(&values[..rows.len() * graph.output_row]);

@@ -224,7 +224,8 @@ mod tests {
         let b = &model.bundle;
         let mut inference = model.inference().unwrap();
         let rows = 37;
-        let window = (b.past + 1) * b.encoding_size;
+        let window = (b.past + 1) * b.encoding.past;
+        assert_eq!(window, (b.future + 1) * b.encoding.future);
         let past = noise(rows * window, 1);
         let future = noise(rows * window, 2);
         let previous = noise(rows * b.latent_size, 3);
@@ -255,8 +256,10 @@ mod tests {
         let model = default_model();
         let b = &model.bundle;
         let mut inference = model.inference().unwrap();
-        let window = (b.past + 1) * b.encoding_size;
-        let (past, future) = (noise(window, 7), noise(window, 8));
+        let (past, future) = (
+            noise((b.past + 1) * b.encoding.past, 7),
+            noise((b.future + 1) * b.encoding.future, 8),
+        );
         let previous = noise(b.latent_size, 9);
         let mut first = Vec::new();
         let mut second = Vec::new();

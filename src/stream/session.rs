@@ -169,7 +169,7 @@ impl Session {
             unencoded_mfcc: VecDeque::new(),
             frames: 0,
             ended: false,
-            encodings: vec![0.0; window * bundle.encoding_size],
+            encodings: vec![0.0; window * bundle.encoding.size],
             encoded: 0,
             next_step: 0,
             step_in_flight: false,
@@ -383,7 +383,7 @@ impl Session {
 
     /// Takes the encodings of the rows `frames_to_encode` gave, in order.
     pub fn accept_encodings(&mut self, encodings: &[f32]) {
-        let size = self.model.bundle.encoding_size;
+        let size = self.model.bundle.encoding.size;
         let n_mfcc = self.model.bundle.audio.n_mfcc;
         let slots = self.encodings.len() / size;
         for encoding in encodings.chunks_exact(size) {
@@ -413,11 +413,12 @@ impl Session {
         let bundle = &self.model.bundle;
         let t = self.next_step as isize;
         let (before, after) = (bundle.past as isize, bundle.future as isize);
+        let layout = bundle.encoding;
         for f in t - before..=t {
-            past.extend_from_slice(self.encoding(f));
+            past.extend_from_slice(&self.encoding(f)[..layout.past]);
         }
         for f in (t..=t + after).rev() {
-            future_reversed.extend_from_slice(self.encoding(f));
+            future_reversed.extend_from_slice(&self.encoding(f)[layout.size - layout.future..]);
         }
         previous.extend_from_slice(&self.previous_latent);
         self.step_in_flight = true;
@@ -426,7 +427,7 @@ impl Session {
 
     /// The encoding of frame f; zero frames outside the recording.
     fn encoding(&self, f: isize) -> &[f32] {
-        let size = self.model.bundle.encoding_size;
+        let size = self.model.bundle.encoding.size;
         let outside = f < 0 || (self.ended && f as usize >= self.frames);
         if outside {
             return self.model.padding_encoding();

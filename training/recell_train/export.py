@@ -6,10 +6,17 @@ bundle.json that holds everything the server needs to reproduce training's
 processing (schema: training/bundle.schema.json), vocab.json for
 `recell features`, and weights.pt for the reference inference.
 
-- frame_encoder.onnx: frame (batch, width) -> encoding (batch, 150)
-- step.onnx: past (batch, 31, 150) = encodings of frames t-30 .. t,
-  future_reversed (batch, 31, 150) = encodings of frames t+30 down to t,
-  previous (batch, latent) -> latent (batch, latent); two native GRU nodes
+- frame_encoder.onnx: frame (batch, width) -> encoding (batch, 900): the
+  frame's highway encoding already multiplied by both GRUs' input weights
+  (forward gates r z n, then backward gates r z n, input biases added), so
+  that each frame's input projection is computed once, not 31 times;
+- step.onnx: past (batch, 31, 450) = the forward projections (the first
+  half of the encodings) of frames t-30 .. t, future_reversed (batch, 31,
+  450) = the backward projections (the second half) of frames t+30 down to t,
+  previous (batch, latent) -> latent (batch, latent). The recurrences are
+  written out step by step (one matrix product with the recurrent weights and
+  the gate arithmetic per step), which batches well in tract, whose fused GRU
+  op runs one row at a time;
 - decoder.onnx: latent (batch, latent) -> poses (batch, 3, kept) in [0, 1]
 """
 
@@ -26,15 +33,48 @@ import onnx
 import onnxruntime
 import torch
 from torch import nn
+from torch.nn import functional
 
 from recell_train.data import DataError
-from recell_train.models import FUTURE, HALF, PAST
+from recell_train.models import FUTURE, HALF, PAST, ReCell
 from recell_train.recell import RecellError
 from recell_train.reference import SMOOTHING_ORDER, SMOOTHING_WINDOW, Trained, overlap_average
 
 BUNDLE_FORMAT_VERSION = 1
+RECURRENT_OPS = {"GRU", "LSTM", "RNN", "Loop", "Scan"}
 PARITY_TOLERANCE = 1e-5  # any graph against its PyTorch module, given the same inputs
 FREE_RUNNING_TOLERANCE = 1e-3  # the whole auto-regressive loop, each side on its own outputs
+
+
+def input_projections(recell: ReCell, encoded: torch.Tensor) -> torch.Tensor:
+    """(..., hidden) encodings -> (..., 6 hidden): both GRUs' input-side gate pre-activations."""
+    forward = functional.linear(encoded, recell.gru_forward.weight_ih_l0, recell.gru_forward.bias_ih_l0)
+    backward = functional.linear(encoded, recell.gru_backward.weight_ih_l0, recell.gru_backward.bias_ih_l0)
+    return torch.cat([forward, backward], dim=-1)
+
+
+def unrolled_gru(gru: nn.GRU, projected: torch.Tensor) -> torch.Tensor:
+    """The last hidden state of `gru` from zero over (batch, steps, 3 hidden) input projections,
+    one explicit step at a time (PyTorch's gate order r, z, n)."""
+    hidden = gru.hidden_size
+    state = projected.new_zeros(projected.shape[0], hidden)
+    for step in range(projected.shape[1]):
+        gx = projected[:, step]
+        gh = functional.linear(state, gru.weight_hh_l0, gru.bias_hh_l0)
+        reset_update = torch.sigmoid(gx[:, : 2 * hidden] + gh[:, : 2 * hidden])
+        reset, update = reset_update[:, :hidden], reset_update[:, hidden:]
+        candidate = torch.tanh(gx[:, 2 * hidden :] + reset * gh[:, 2 * hidden :])
+        state = candidate + update * (state - candidate)
+    return state
+
+
+class _FrameEncoder(nn.Module):
+    def __init__(self, trained: Trained) -> None:
+        super().__init__()
+        self.recell = trained.recell
+
+    def forward(self, frame):
+        return input_projections(self.recell, self.recell.encoder(frame))
 
 
 class _Step(nn.Module):
@@ -43,7 +83,10 @@ class _Step(nn.Module):
         self.recell = trained.recell
 
     def forward(self, past, future_reversed, previous):
-        return self.recell.step(self.recell.centre(past, future_reversed), previous)
+        recell = self.recell
+        forward = unrolled_gru(recell.gru_forward, past)
+        backward = unrolled_gru(recell.gru_backward, future_reversed)
+        return recell.step(torch.cat([forward, backward], dim=-1), previous)
 
 
 class _Decoder(nn.Module):
@@ -65,25 +108,25 @@ def _graph_spec(file: str, inputs: list[tuple[str, list]], outputs: list[tuple[s
 
 def export_graphs(trained: Trained, out: Path) -> dict:
     width = trained.weights["feature_width"]
-    hidden = trained.recell.gru_forward.hidden_size
+    gates = 3 * trained.recell.gru_forward.hidden_size  # one GRU's input projection
     latent = trained.recell.latent
     kept = trained.codec.width
     specs = {
         "frame_encoder": _graph_spec(
-            "frame_encoder.onnx", [("frame", ["batch", width])], [("encoding", ["batch", hidden])]
+            "frame_encoder.onnx", [("frame", ["batch", width])], [("encoding", ["batch", 2 * gates])]
         ),
         "step": _graph_spec(
             "step.onnx",
             [
-                ("past", ["batch", HALF, hidden]),
-                ("future_reversed", ["batch", HALF, hidden]),
+                ("past", ["batch", HALF, gates]),
+                ("future_reversed", ["batch", HALF, gates]),
                 ("previous", ["batch", latent]),
             ],
             [("latent", ["batch", latent])],
         ),
         "decoder": _graph_spec("decoder.onnx", [("latent", ["batch", latent])], [("poses", ["batch", 3, kept])]),
     }
-    modules = {"frame_encoder": trained.recell.encoder, "step": _Step(trained), "decoder": _Decoder(trained)}
+    modules = {"frame_encoder": _FrameEncoder(trained), "step": _Step(trained), "decoder": _Decoder(trained)}
     for name, spec in specs.items():
         examples = tuple(torch.zeros(2, *s["shape"][1:]) for s in spec["inputs"])
         names_in = [s["name"] for s in spec["inputs"]]
@@ -98,9 +141,9 @@ def export_graphs(trained: Trained, out: Path) -> dict:
             opset_version=17,
             dynamo=False,
         )
-    gru_nodes = [n.op_type for n in onnx.load(str(out / "step.onnx")).graph.node if n.op_type == "GRU"]
-    if len(gru_nodes) != 2:
-        raise DataError(f"step.onnx holds {len(gru_nodes)} GRU nodes, expected 2 (forward and backward)")
+    recurrent = [n.op_type for n in onnx.load(str(out / "step.onnx")).graph.node if n.op_type in RECURRENT_OPS]
+    if recurrent:
+        raise DataError(f"step.onnx holds recurrent ops {recurrent}; the recurrence should be written out")
     return specs
 
 
@@ -157,12 +200,15 @@ def parity(trained: Trained, bundle: Path, features: np.ndarray) -> dict[str, fl
     }
     padded = np.pad(features, ((PAST, FUTURE), (0, 0))).astype(np.float32)
     with torch.no_grad():
-        torch_encoded = trained.recell.encoder(torch.from_numpy(padded)).numpy()
+        torch_encoded = input_projections(trained.recell, trained.recell.encoder(torch.from_numpy(padded))).numpy()
     encoded = sessions["frame_encoder"].run(None, {"frame": padded})[0]
     worst_same = float(np.abs(encoded - torch_encoded).max())
 
+    gates = encoded.shape[1] // 2
+
     def step(windows: np.ndarray, previous: np.ndarray) -> np.ndarray:
-        inputs = {"past": windows[None, :HALF], "future_reversed": windows[PAST:][::-1][None].copy()}
+        past = windows[None, :HALF, :gates]
+        inputs = {"past": past, "future_reversed": windows[PAST:, gates:][::-1][None].copy()}
         return sessions["step"].run(None, {**inputs, "previous": previous[None]})[0][0]
 
     previous = np.zeros(trained.recell.latent, np.float32)

@@ -61,7 +61,9 @@ def test_bundle_graphs_equal_pytorch(bundle, run):
     result = parity(trained, bundle, features)
     assert result["same_inputs"] < PARITY_TOLERANCE
     assert result["free_running"] < FREE_RUNNING_TOLERANCE
-    assert [n.op_type for n in onnx.load(str(bundle / "step.onnx")).graph.node].count("GRU") == 2
+    ops = [n.op_type for n in onnx.load(str(bundle / "step.onnx")).graph.node]
+    # Two recurrences of 31 steps, each step one product with the recurrent weights.
+    assert "GRU" not in ops and ops.count("MatMul") + ops.count("Gemm") >= 2 * 31
 
 
 def test_step_graph_batches(bundle):
