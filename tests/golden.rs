@@ -5,13 +5,12 @@
 //! Two comparisons, because the model is auto-regressive:
 //! - on PyTorch's own inputs (its features, and its previous latent at each
 //!   step), tract's graphs and the Rust decoding give PyTorch's latents and
-//!   poses within 1e-4: the same functions;
+//!   poses: the same functions;
 //! - running freely over the whole clip (each side feeding back its own
-//!   latents), rounding differences are amplified by the model. PyTorch in
-//!   float32 is itself 6.2e-5 away from PyTorch in float64 on mary's poses;
-//!   tract's float32 kernels (rational tanh and sigmoid fits) are further,
-//!   so the bound here is FREE_RUNNING_TOLERANCE (see benches/BENCHMARKS.md
-//!   for the measured values).
+//!   latents), where rounding differences are amplified by the model: every
+//!   pose channel still within 1e-4. (PyTorch in float32 is itself 6.2e-5
+//!   from PyTorch in float64 on mary; see `tanh_from_exp` in the exporter for
+//!   the tract kernel that once put this at 1e-3.)
 
 use std::path::Path;
 use std::sync::{Arc, OnceLock};
@@ -24,9 +23,10 @@ use recell::model::decode::{OverlapAverage, SmoothingStream};
 use recell::stream::{RotationFormat, generate};
 use recell::text::read_transcript;
 
-/// Any pose channel (root position in cm, rotation vectors in radians).
-const SAME_INPUTS_TOLERANCE: f32 = 1e-4;
-const FREE_RUNNING_TOLERANCE: f32 = 2e-3;
+/// Any pose channel (root position in cm, rotation vectors in radians), and
+/// any latent.
+const SAME_INPUTS_TOLERANCE: f32 = 1e-5;
+const FREE_RUNNING_TOLERANCE: f32 = 1e-4;
 
 struct Case {
     name: &'static str,

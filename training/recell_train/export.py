@@ -53,6 +53,17 @@ def input_projections(recell: ReCell, encoded: torch.Tensor) -> torch.Tensor:
     return torch.cat([forward, backward], dim=-1)
 
 
+def tanh_from_exp(x: torch.Tensor) -> torch.Tensor:
+    """tanh written as 1 - 2 / (exp(2x) + 1), the same function, for tract.
+
+    tract's float32 Tanh is a rational fit clamped to [-7.5, 7.5], so beyond that it returns
+    tanh(7.5), up to 6e-7 off. About 3 % of the default model's GRU candidate pre-activations
+    lie beyond 7.5, and the auto-regression amplified that to 1e-3 in the poses of a whole clip;
+    tract's Exp has no such clamp (measured: 6e-5, within the 1e-4 the server promises).
+    """
+    return 1 - 2 / (torch.exp(2 * x) + 1)
+
+
 def unrolled_gru(gru: nn.GRU, projected: torch.Tensor) -> torch.Tensor:
     """The last hidden state of `gru` from zero over (batch, steps, 3 hidden) input projections,
     one explicit step at a time (PyTorch's gate order r, z, n)."""
@@ -63,7 +74,7 @@ def unrolled_gru(gru: nn.GRU, projected: torch.Tensor) -> torch.Tensor:
         gh = functional.linear(state, gru.weight_hh_l0, gru.bias_hh_l0)
         reset_update = torch.sigmoid(gx[:, : 2 * hidden] + gh[:, : 2 * hidden])
         reset, update = reset_update[:, :hidden], reset_update[:, hidden:]
-        candidate = torch.tanh(gx[:, 2 * hidden :] + reset * gh[:, 2 * hidden :])
+        candidate = tanh_from_exp(gx[:, 2 * hidden :] + reset * gh[:, 2 * hidden :])
         state = candidate + update * (state - candidate)
     return state
 
