@@ -249,26 +249,33 @@ mod tests {
         }
     }
 
-    /// tract's GRU would carry its hidden state into the next call on a
+    /// tract's GRU op would carry its hidden state into the next call on a
     /// reused state; with the reset, a call depends on its inputs alone.
+    /// (The default bundle's step has its recurrence written out, so this
+    /// uses a small graph with a native GRU node: tests/data/graphs/gru.onnx,
+    /// made by training/recell_train/golden_gru.py.)
     #[test]
     fn the_same_input_twice_on_one_state_gives_the_same_output() {
-        let model = default_model();
-        let b = &model.bundle;
-        let mut inference = model.inference().unwrap();
-        let (past, future) = (
-            noise((b.past + 1) * b.encoding.past, 7),
-            noise((b.future + 1) * b.encoding.future, 8),
-        );
-        let previous = noise(b.latent_size, 9);
-        let mut first = Vec::new();
-        let mut second = Vec::new();
-        inference
-            .step(&past, &future, &previous, 1, &mut first)
-            .unwrap();
-        inference
-            .step(&past, &future, &previous, 1, &mut second)
-            .unwrap();
+        use bundle::{Dim, GraphSpec, TensorSpec};
+        let tensor = |name: &str, dims: &[usize]| TensorSpec {
+            name: name.into(),
+            shape: std::iter::once(Dim::Symbol("batch".into()))
+                .chain(dims.iter().map(|&d| Dim::Size(d)))
+                .collect(),
+        };
+        let spec = GraphSpec {
+            file: "gru.onnx".into(),
+            inputs: vec![tensor("x", &[5, 4])],
+            outputs: vec![tensor("h", &[8])],
+        };
+        let path = Path::new("tests/data/graphs/gru.onnx");
+        let graph = Arc::new(Graph::load("gru", path, &spec, &[1, 4]).unwrap());
+        let mut runner = graph.runner().unwrap();
+        let x = noise(3 * 5 * 4, 11);
+        let (mut first, mut second) = (Vec::new(), Vec::new());
+        runner.run(&[&x], 3, &mut first).unwrap();
+        runner.run(&[&x], 3, &mut second).unwrap();
+        assert!(first.iter().any(|&v| v != 0.0));
         assert_eq!(first, second);
     }
 }
