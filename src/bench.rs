@@ -52,8 +52,8 @@ impl BatchTiming {
     }
 }
 
-/// Deterministic filler in [-1, 1) for graph inputs.
-fn filler(count: usize, seed: u32) -> Vec<f32> {
+/// Deterministic filler in [-1, 1) for graph inputs (benchmarks and tests).
+pub fn filler(count: usize, seed: u32) -> Vec<f32> {
     let mut state = seed.wrapping_mul(0x9E37_79B9) | 1;
     (0..count)
         .map(|_| {

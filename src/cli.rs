@@ -242,11 +242,7 @@ fn generate_poses(
     rotation: RotationFormat,
     output: &Path,
 ) -> anyhow::Result<()> {
-    let bundle_dir = match input.bundle {
-        Some(dir) => dir.to_path_buf(),
-        None => default_bundle_dir()?,
-    };
-    let model = Arc::new(Model::load(&bundle_dir, &[1])?);
+    let model = Arc::new(Model::load(&bundle_or_default(input.bundle)?, &[1])?);
     let words = input.words.map(read_transcript).transpose()?;
     let pcm = read_wav(input.audio)?;
     let generation = stream::generate(&model, &pcm, words.as_deref(), rotation)
@@ -292,11 +288,7 @@ fn bench(
         !batches.is_empty() && !batches.contains(&0),
         "--batches must be positive numbers, not {batches:?}"
     );
-    let bundle_dir = match bundle {
-        Some(dir) => dir.to_path_buf(),
-        None => default_bundle_dir()?,
-    };
-    let model = Arc::new(Model::load(&bundle_dir, batches)?);
+    let model = Arc::new(Model::load(&bundle_or_default(bundle)?, batches)?);
     let speech = read_wav(speech)?;
     let budget = std::time::Duration::from_secs_f64(seconds);
     let mut rows = Vec::new();
@@ -311,6 +303,14 @@ fn bench(
         rows.push((graphs, pipeline));
     }
     print_stdout(&crate::bench::table(model.bundle.fps, &rows))
+}
+
+/// The bundle folder named on the command line, or the default model's.
+fn bundle_or_default(bundle: Option<&Path>) -> anyhow::Result<PathBuf> {
+    Ok(match bundle {
+        Some(dir) => dir.to_path_buf(),
+        None => default_bundle_dir()?,
+    })
 }
 
 fn write_jsonl(poses: &[Pose], output: &Path) -> Result<(), FileError> {

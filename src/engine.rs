@@ -298,16 +298,17 @@ impl WorkerLoop {
     fn deliver(&mut self) {
         self.live.retain_mut(|live| {
             let session = &mut live.session;
-            let events = session
+            let sink = &mut live.sink;
+            let warnings = session
                 .take_warnings()
-                .map(Event::Warning)
-                .collect::<Vec<_>>()
-                .into_iter()
-                .chain(session.take_poses().map(Event::Pose).collect::<Vec<_>>());
-            for event in events {
-                if live.sink.send(event).is_err() {
-                    return false;
-                }
+                .try_for_each(|w| sink.send(Event::Warning(w)));
+            let sent = warnings.and_then(|()| {
+                session
+                    .take_poses()
+                    .try_for_each(|p| sink.send(Event::Pose(p)))
+            });
+            if sent.is_err() {
+                return false;
             }
             if session.is_complete() {
                 let _ = live.sink.send(Event::End(session.summary()));

@@ -37,16 +37,6 @@ struct Plan {
     runnable: Arc<TypedRunnableModel>,
 }
 
-fn row_size(shape: &[Dim]) -> usize {
-    shape[1..]
-        .iter()
-        .map(|d| match d {
-            Dim::Size(n) => *n,
-            Dim::Symbol(_) => 1,
-        })
-        .product()
-}
-
 fn row_shape(shape: &[Dim], batch: usize) -> Vec<usize> {
     std::iter::once(batch)
         .chain(shape[1..].iter().map(|d| match d {
@@ -73,16 +63,17 @@ impl Graph {
             .iter()
             .map(|&batch| plan(&model, spec, &input_order, batch).map_err(fail))
             .collect::<Result<Vec<_>, _>>()?;
+        let input_shapes: Vec<Vec<usize>> = spec
+            .inputs
+            .iter()
+            .map(|t| row_shape(&t.shape, 1)[1..].to_vec())
+            .collect();
         Ok(Graph {
             name,
-            input_shapes: spec
-                .inputs
-                .iter()
-                .map(|t| row_shape(&t.shape, 1)[1..].to_vec())
-                .collect(),
-            input_rows: spec.inputs.iter().map(|t| row_size(&t.shape)).collect(),
+            input_rows: input_shapes.iter().map(|s| s.iter().product()).collect(),
+            input_shapes,
             input_order,
-            output_row: row_size(&spec.outputs[0].shape),
+            output_row: row_shape(&spec.outputs[0].shape, 1).iter().product(),
             plans,
         })
     }

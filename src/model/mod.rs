@@ -198,24 +198,12 @@ impl Inference {
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::bench::filler as noise;
     use std::sync::OnceLock;
 
     pub(crate) fn default_model() -> &'static Model {
         static MODEL: OnceLock<Model> = OnceLock::new();
         MODEL.get_or_init(|| Model::load(Path::new("models/default"), &[1, 8, 32]).unwrap())
-    }
-
-    /// Deterministic pseudo-random inputs in [-1, 1).
-    fn noise(count: usize, seed: u32) -> Vec<f32> {
-        let mut state = seed.wrapping_mul(2654435761).wrapping_add(1);
-        (0..count)
-            .map(|_| {
-                state ^= state << 13;
-                state ^= state >> 17;
-                state ^= state << 5;
-                (state as f32 / u32::MAX as f32) * 2.0 - 1.0
-            })
-            .collect()
     }
 
     #[test]

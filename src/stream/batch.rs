@@ -38,15 +38,12 @@ impl Batcher {
         self.previous.clear();
         self.stepping.clear();
         for (index, session) in sessions.iter_mut().enumerate() {
-            let inputs = (
+            let (past, future, previous) = (
                 &mut self.past,
                 &mut self.future_reversed,
                 &mut self.previous,
             );
-            if session
-                .borrow_mut()
-                .step_inputs(inputs.0, inputs.1, inputs.2)
-            {
+            if session.borrow_mut().step_inputs(past, future, previous) {
                 self.stepping.push(index);
             }
         }
