@@ -13,10 +13,11 @@ use crate::audio::{MfccConfig, read_wav};
 use crate::dataset::{self, Progress};
 use crate::error::{FileError, create_file};
 use crate::features::SpeechFeatures;
-use crate::model::{Model, default_bundle_dir};
+use crate::model::{DEFAULT_BATCH_SIZES, Model, default_bundle_dir};
 use crate::motion::kinematics::joint_positions;
 use crate::motion::pose::{frame_from_pose_features, pose_feature_count};
 use crate::motion::{Motion, load_skeleton};
+use crate::server::{LogFormat, ServerConfig};
 use crate::stream::{self, Pose, RotationFormat};
 use crate::text::{Vocabulary, WordSpan, read_transcript};
 
@@ -122,6 +123,16 @@ pub enum Command {
         #[arg(short, long)]
         output: PathBuf,
     },
+    /// Serve the model: WebSocket streams at /v1/stream (proto/PROTOCOL.md),
+    /// health, readiness, metrics and model info over HTTP, the web demo at /.
+    /// Stops on SIGTERM or SIGINT after letting sessions finish.
+    Serve {
+        #[command(flatten)]
+        config: ServerConfig,
+        /// Check the configuration and load the model, then exit.
+        #[arg(long)]
+        check: bool,
+    },
     /// Measure inference on one thread: per-tick time of the graphs and of
     /// the whole session pipeline at each batch size, and the real-time
     /// sessions per core that follow (benches/BENCHMARKS.md).
@@ -180,6 +191,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             bvh_write(&skeleton, &frames, fps, &output)
         }
         Command::Positions { file, output } => positions(&file, &output),
+        Command::Serve { config, check } => serve(config, check),
         Command::Bench {
             bundle,
             speech,
@@ -272,6 +284,59 @@ fn generate_poses(
         output.display()
     );
     Ok(())
+}
+
+fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
+    init_logging(config.log_format);
+    config.check().map_err(anyhow::Error::msg)?;
+    let bundle = bundle_or_default(config.bundle.as_deref())?;
+    let model = Arc::new(Model::load(&bundle, &DEFAULT_BATCH_SIZES)?);
+    let name = model.bundle.name.clone();
+    if check {
+        println!(
+            "configuration OK; model {name:?} from {} loads",
+            bundle.display()
+        );
+        return Ok(());
+    }
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    runtime.block_on(async {
+        let listener = tokio::net::TcpListener::bind(config.addr)
+            .await
+            .with_context(|| format!("listening on {}", config.addr))?;
+        let addr = listener.local_addr()?;
+        println!("recell serving model {name:?} at http://{addr}/ (stream: ws://{addr}/v1/stream)");
+        crate::server::run(config, model, listener, shutdown_signal()).await
+    })
+}
+
+/// Completes on SIGINT (Ctrl-C) or SIGTERM.
+async fn shutdown_signal() {
+    let interrupt = tokio::signal::ctrl_c();
+    #[cfg(unix)]
+    {
+        use tokio::signal::unix::{SignalKind, signal};
+        let mut terminate = signal(SignalKind::terminate()).expect("installing a SIGTERM handler");
+        tokio::select! {
+            _ = interrupt => {}
+            _ = terminate.recv() => {}
+        }
+    }
+    #[cfg(not(unix))]
+    let _ = interrupt.await;
+}
+
+/// Logs on stderr, filtered by RECELL_LOG (e.g. `debug`, `recell=trace`).
+fn init_logging(format: LogFormat) {
+    let filter = tracing_subscriber::EnvFilter::try_from_env("RECELL_LOG")
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    let builder = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr);
+    match format {
+        LogFormat::Text => builder.init(),
+        LogFormat::Json => builder.json().init(),
+    }
 }
 
 fn bench(

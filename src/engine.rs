@@ -14,6 +14,7 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
 use std::thread::JoinHandle;
+use std::time::{Duration, Instant};
 
 use crate::audio::AudioError;
 use crate::model::{Inference, Model, ModelError};
@@ -52,6 +53,17 @@ impl Sink for Sender<Event> {
     }
 }
 
+/// Told about every engine tick that stepped at least one session (for
+/// metrics); called on the inference thread, so it must be quick.
+pub trait TickObserver: Send + Sync + 'static {
+    fn tick(&self, steps: usize, duration: Duration);
+}
+
+/// No observer.
+impl TickObserver for () {
+    fn tick(&self, _steps: usize, _duration: Duration) {}
+}
+
 enum Command {
     Open(u64, Box<Session>, Box<dyn Sink>),
     Audio(u64, Vec<f32>),
@@ -77,13 +89,23 @@ struct Worker {
 impl Engine {
     /// Starts `threads` inference threads (at least one) on `model`.
     pub fn start(model: Arc<Model>, threads: usize) -> Result<Engine, ModelError> {
+        Self::start_observed(model, threads, Arc::new(()))
+    }
+
+    /// As `start`, telling `observer` about every tick.
+    pub fn start_observed(
+        model: Arc<Model>,
+        threads: usize,
+        observer: Arc<dyn TickObserver>,
+    ) -> Result<Engine, ModelError> {
         let workers = (0..threads.max(1))
             .map(|index| {
                 let inference = model.inference()?;
                 let (commands, inbox) = mpsc::channel();
+                let observer = observer.clone();
                 let thread = std::thread::Builder::new()
                     .name(format!("recell-engine-{index}"))
-                    .spawn(move || WorkerLoop::new(inference, inbox).run())
+                    .spawn(move || WorkerLoop::new(inference, inbox, observer).run())
                     .expect("the OS starts a thread");
                 Ok(Worker {
                     commands,
@@ -192,16 +214,22 @@ struct WorkerLoop {
     inbox: Receiver<Command>,
     live: Vec<Live>,
     batcher: Batcher,
+    observer: Arc<dyn TickObserver>,
     open: bool,
 }
 
 impl WorkerLoop {
-    fn new(inference: Inference, inbox: Receiver<Command>) -> Self {
+    fn new(
+        inference: Inference,
+        inbox: Receiver<Command>,
+        observer: Arc<dyn TickObserver>,
+    ) -> Self {
         Self {
             inference,
             inbox,
             live: Vec::new(),
             batcher: Batcher::default(),
+            observer,
             open: true,
         }
     }
@@ -284,11 +312,16 @@ impl WorkerLoop {
     fn step_batch(&mut self) {
         let mut sessions: Vec<&mut Session> =
             self.live.iter_mut().map(|l| &mut l.session).collect();
-        if let Err(error) = self.batcher.tick(&mut sessions, &mut self.inference) {
-            // A graph that fails fails every session of the batch alike.
-            let failure = SessionFailure::Inference(error.to_string());
-            for mut live in self.live.drain(..) {
-                let _ = live.sink.send(Event::Failed(failure.clone()));
+        let started = Instant::now();
+        match self.batcher.tick(&mut sessions, &mut self.inference) {
+            Ok(0) => {}
+            Ok(steps) => self.observer.tick(steps, started.elapsed()),
+            Err(error) => {
+                // A graph that fails fails every session of the batch alike.
+                let failure = SessionFailure::Inference(error.to_string());
+                for mut live in self.live.drain(..) {
+                    let _ = live.sink.send(Event::Failed(failure.clone()));
+                }
             }
         }
     }

@@ -6,7 +6,7 @@
 //! Python training side can never compute features differently: training calls
 //! the `recell` binary (`recell features`, `recell dataset`) to turn data into
 //! arrays. The compute modules (`audio`, `text`, `motion`) are synchronous and
-//! pure; nothing here knows about threads, sockets or clocks.
+//! pure; only `engine` (threads) and `server` (sockets, clocks) are not.
 
 pub mod array;
 pub mod audio;
@@ -18,5 +18,6 @@ pub mod error;
 pub mod features;
 pub mod model;
 pub mod motion;
+pub mod server;
 pub mod stream;
 pub mod text;

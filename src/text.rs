@@ -106,14 +106,18 @@ impl Vocabulary {
         unknown
     }
 
-    pub fn to_json(&self) -> String {
-        let symbols = [PAD_NAME.to_string(), UNK_NAME.to_string()]
+    /// Every symbol's name, in index order: PAD, UNK, then the characters.
+    pub fn symbols(&self) -> Vec<String> {
+        [PAD_NAME.to_string(), UNK_NAME.to_string()]
             .into_iter()
             .chain(self.characters.iter().map(|c| c.to_string()))
-            .collect();
+            .collect()
+    }
+
+    pub fn to_json(&self) -> String {
         let file = VocabularyJson {
             format: VOCAB_FORMAT.into(),
-            symbols,
+            symbols: self.symbols(),
         };
         serde_json::to_string_pretty(&file).expect("a vocabulary serialises")
     }

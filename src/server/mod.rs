@@ -1,0 +1,251 @@
+//! The network server (`recell serve`): axum routes for the `recell.v1`
+//! WebSocket stream and the operational endpoints, admission (API keys,
+//! Origin allow-list, session slots), and graceful shutdown. The model runs
+//! on the engine's threads; this module only moves messages and enforces
+//! limits, so it never blocks the async runtime.
+//!
+//! Routes: `/v1/stream` (WebSocket, see proto/PROTOCOL.md), `/healthz`
+//! (alive), `/readyz` (serving and a slot free, else 503), `/metrics`
+//! (Prometheus text), `/v1/model` (bundle and skeleton), and `/` (the web/
+//! folder).
+//!
+//! Shutdown: when the `shutdown` future of [`run`] completes the listener
+//! stops accepting, every session is told `going_away` and finished like an
+//! `end` (the poses of the audio received still go out); sessions still
+//! running when the grace period is over get an error and are closed.
+
+pub mod admission;
+pub mod config;
+pub mod metrics;
+pub mod protocol;
+mod session;
+
+use std::future::Future;
+use std::net::SocketAddr;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::{Duration, SystemTime, UNIX_EPOCH};
+
+use axum::Router;
+use axum::extract::ws::WebSocketUpgrade;
+use axum::extract::{ConnectInfo, Query, State};
+use axum::http::{HeaderMap, StatusCode, header};
+use axum::response::{IntoResponse, Response};
+use axum::routing::get;
+use serde::Deserialize;
+use serde_json::json;
+use tokio::net::TcpListener;
+use tokio::sync::{Semaphore, watch};
+use tower_http::services::ServeDir;
+use tracing::{info, warn};
+
+pub use config::{Limits, LogFormat, ServerConfig};
+pub use metrics::Metrics;
+
+use crate::engine::Engine;
+use crate::model::Model;
+use crate::stream::RotationFormat;
+
+/// Where the server is in its life.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    Serving,
+    /// Shutting down: sessions finish what they have.
+    Draining,
+    /// The grace period is over: sessions still open are closed.
+    Closing,
+}
+
+/// What every request handler shares.
+pub struct AppState {
+    config: ServerConfig,
+    engine: Engine,
+    model: ModelInfo,
+    metrics: Arc<Metrics>,
+    slots: Arc<Semaphore>,
+    phase: watch::Sender<Phase>,
+    /// Distinguishes this process's session ids from another's.
+    instance: String,
+}
+
+/// The parts of the bundle that clients are told.
+struct ModelInfo {
+    fps: f64,
+    skeleton: serde_json::Value,
+    /// The `/v1/model` document.
+    description: String,
+}
+
+impl ModelInfo {
+    fn new(model: &Model) -> Self {
+        let bundle = &model.bundle;
+        let skeleton = bundle.skeleton.to_json();
+        let description = json!({
+            "name": bundle.name,
+            "protocol": protocol::PROTOCOL,
+            "fps": bundle.fps,
+            "latency_frames": bundle.latency_frames(),
+            "window": {"past": bundle.past, "future": bundle.future},
+            "model_sample_rate": bundle.audio.sample_rate,
+            "vocabulary": bundle.vocabulary.symbols(),
+            "rotation_formats": RotationFormat::ALL.map(RotationFormat::name),
+            "skeleton": skeleton,
+            "provenance": bundle.provenance,
+            "metrics": bundle.metrics,
+        })
+        .to_string();
+        Self {
+            fps: bundle.fps,
+            skeleton,
+            description,
+        }
+    }
+}
+
+/// Serves until `shutdown` completes, then drains (see the module docs).
+pub async fn run(
+    config: ServerConfig,
+    model: Arc<Model>,
+    listener: TcpListener,
+    shutdown: impl Future<Output = ()> + Send + 'static,
+) -> anyhow::Result<()> {
+    config.check().map_err(anyhow::Error::msg)?;
+    let metrics = Arc::new(Metrics::new());
+    let engine = Engine::start_observed(model.clone(), config.engine_threads, metrics.clone())?;
+    let web = web_dir(config.web.as_deref());
+    let state = Arc::new(AppState {
+        slots: Arc::new(Semaphore::new(config.limits.max_sessions)),
+        phase: watch::Sender::new(Phase::Serving),
+        model: ModelInfo::new(&model),
+        instance: instance_id(),
+        engine,
+        metrics,
+        config,
+    });
+    let app = router(state.clone(), web);
+    let draining = {
+        let state = state.clone();
+        async move {
+            shutdown.await;
+            info!("shutting down: draining sessions");
+            state.phase.send_replace(Phase::Draining);
+        }
+    };
+    axum::serve(
+        listener,
+        app.into_make_service_with_connect_info::<SocketAddr>(),
+    )
+    .with_graceful_shutdown(draining)
+    .await?;
+    wait_for_sessions(&state).await;
+    info!("stopped");
+    Ok(())
+}
+
+/// Upgraded connections outlive axum's own graceful shutdown: wait for every
+/// session slot to come back, closing the stragglers after the grace period.
+async fn wait_for_sessions(state: &AppState) {
+    let slots = state.config.limits.max_sessions as u32;
+    let all_back = || state.slots.acquire_many(slots);
+    if tokio::time::timeout(state.config.grace(), all_back())
+        .await
+        .is_ok()
+    {
+        return;
+    }
+    state.phase.send_replace(Phase::Closing);
+    let patience = state.config.limits.write_timeout() + Duration::from_secs(1);
+    if tokio::time::timeout(patience, all_back()).await.is_err() {
+        warn!("sessions still open after the grace period; exiting anyway");
+    }
+}
+
+fn router(state: Arc<AppState>, web: PathBuf) -> Router {
+    Router::new()
+        .route("/v1/stream", get(stream))
+        .route("/healthz", get(|| async { "ok\n" }))
+        .route("/readyz", get(readyz))
+        .route("/metrics", get(metrics_text))
+        .route("/v1/model", get(model_description))
+        .fallback_service(ServeDir::new(web))
+        .with_state(state)
+}
+
+#[derive(Debug, Deserialize)]
+struct StreamQuery {
+    /// The API key, for clients that cannot set headers.
+    token: Option<String>,
+}
+
+async fn stream(
+    State(state): State<Arc<AppState>>,
+    ConnectInfo(peer): ConnectInfo<SocketAddr>,
+    headers: HeaderMap,
+    Query(query): Query<StreamQuery>,
+    upgrade: WebSocketUpgrade,
+) -> Response {
+    let admitted = admission::admit(&state.config, &headers, query.token.as_deref()).and_then(
+        |()| match *state.phase.borrow() {
+            Phase::Serving => Ok(()),
+            _ => Err(admission::Refusal::GoingAway),
+        },
+    );
+    if let Err(refusal) = admitted {
+        info!(%peer, reason = refusal.reason(), "connection refused");
+        state.metrics.rejected(refusal.reason());
+        return refusal.into_response();
+    }
+    let limits = &state.config.limits;
+    let upgrade = upgrade
+        .max_message_size(limits.max_message_bytes)
+        .max_frame_size(limits.max_message_bytes);
+    match state.slots.clone().try_acquire_owned() {
+        Ok(permit) => upgrade.on_upgrade(move |socket| session::serve(socket, state, permit, peer)),
+        Err(_) => upgrade.on_upgrade(move |socket| session::refuse_full(socket, state, peer)),
+    }
+}
+
+async fn readyz(State(state): State<Arc<AppState>>) -> Response {
+    let phase = *state.phase.borrow();
+    if phase != Phase::Serving {
+        return (StatusCode::SERVICE_UNAVAILABLE, "draining\n").into_response();
+    }
+    if state.slots.available_permits() == 0 {
+        return (StatusCode::SERVICE_UNAVAILABLE, "full\n").into_response();
+    }
+    "ready\n".into_response()
+}
+
+async fn metrics_text(State(state): State<Arc<AppState>>) -> Response {
+    let content_type = "application/openmetrics-text; version=1.0.0; charset=utf-8";
+    (
+        [(header::CONTENT_TYPE, content_type)],
+        state.metrics.render(),
+    )
+        .into_response()
+}
+
+async fn model_description(State(state): State<Arc<AppState>>) -> Response {
+    let body = state.model.description.clone();
+    ([(header::CONTENT_TYPE, "application/json")], body).into_response()
+}
+
+/// The web/ folder beside the binary, else the source tree's.
+fn web_dir(configured: Option<&Path>) -> PathBuf {
+    if let Some(dir) = configured {
+        return dir.to_path_buf();
+    }
+    let beside_binary = std::env::current_exe()
+        .ok()
+        .and_then(|exe| exe.parent().map(|dir| dir.join("web")));
+    beside_binary
+        .filter(|dir| dir.is_dir())
+        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
+}
+
+fn instance_id() -> String {
+    let nanos = SystemTime::now()
+        .duration_since(UNIX_EPOCH)
+        .map_or(0, |d| d.as_nanos());
+    format!("{:x}", (nanos as u64) ^ (std::process::id() as u64))
+}

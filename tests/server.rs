@@ -1,0 +1,674 @@
+//! The server over real sockets on 127.0.0.1: full sessions equal offline
+//! generation, many sessions at once, every documented bad input with its
+//! error and close code (proto/examples/bad-inputs.json) beside a good
+//! session, the limits at their edges, API keys and origins, metrics, and
+//! shutdown.
+
+mod client;
+
+use std::path::Path;
+use std::sync::{Arc, OnceLock};
+use std::time::Duration;
+
+use serde_json::{Value, json};
+use tokio::time::Instant;
+
+use client::{Client, Closed, TestServer, example, http_get, silence_s16, wav_bytes};
+use recell::model::Model;
+use recell::server::ServerConfig;
+use recell::server::protocol::ErrorCode;
+use recell::stream::{RotationFormat, generate};
+use recell::text::read_transcript;
+
+fn model() -> Arc<Model> {
+    static MODEL: OnceLock<Arc<Model>> = OnceLock::new();
+    MODEL
+        .get_or_init(|| {
+            Arc::new(Model::load(Path::new("models/default"), &[1, 8, 32, 128]).unwrap())
+        })
+        .clone()
+}
+
+async fn server(flags: &[&str]) -> TestServer {
+    let config = ServerConfig::from_flags(flags).unwrap();
+    TestServer::start(config, model()).await
+}
+
+/// A start for 16-bit mono audio at 48 kHz without a transcript.
+fn no_transcript() -> Value {
+    json!({"type": "start", "sample_rate": 48000, "encoding": "pcm_s16le"})
+}
+
+/// The JSON lines `recell generate --format jsonl` writes.
+fn generated_lines(wav: &str, words: Option<&str>, rotation: &str) -> Vec<String> {
+    let out = tempfile::tempdir().unwrap();
+    let path = out.path().join("poses.jsonl");
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_recell"));
+    command
+        .args(["generate", wav, "--rotation", rotation, "-o"])
+        .arg(&path);
+    if let Some(words) = words {
+        command.args(["--words", words]);
+    }
+    let status = command.status().unwrap();
+    assert!(status.success());
+    std::fs::read_to_string(&path)
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect()
+}
+
+fn words_message(path: &str) -> Vec<Value> {
+    read_transcript(Path::new(path))
+        .unwrap()
+        .iter()
+        .map(|w| json!({"word": w.word, "start": w.start, "end": w.end}))
+        .collect()
+}
+
+/// Chunk sizes from a fixed linear congruential sequence, 1..4000 bytes of
+/// whole 16-bit samples.
+fn chunk_sizes(seed: u64) -> impl Iterator<Item = usize> {
+    let mut state = seed;
+    std::iter::repeat_with(move || {
+        state = state
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        2 * (1 + (state >> 33) as usize % 2000)
+    })
+}
+
+#[tokio::test]
+async fn a_session_gives_exactly_what_generate_gives() {
+    let server = server(&[]).await;
+    let expected = generated_lines(
+        "tests/data/speech/mary.wav",
+        Some("tests/data/speech/mary.TextGrid"),
+        "euler_zxy_deg",
+    );
+    let words = words_message("tests/data/speech/mary.TextGrid");
+    let (first, rest) = words.split_at(words.len() / 2);
+    let mut client = Client::connect(&server.url()).await;
+    client.send_example("start.json").await;
+    let ready = client.json().await;
+    assert_eq!(ready["type"], "ready");
+    assert_eq!(ready["protocol"], "recell.v1");
+    assert_eq!(ready["latency_frames"], 34);
+    assert_eq!(ready["skeleton"]["joints"].as_array().unwrap().len(), 83);
+    // The later half of the words first, the rest in the middle of the audio.
+    client
+        .send_json(json!({"type": "words", "words": rest}))
+        .await;
+    let audio = wav_bytes("tests/data/speech/mary.wav");
+    let mut at = 0;
+    for (index, size) in chunk_sizes(7).enumerate() {
+        if at >= audio.len() {
+            break;
+        }
+        let end = (at + size).min(audio.len());
+        client.send_audio(&audio[at..end]).await;
+        at = end;
+        if index == 3 {
+            client
+                .send_json(json!({"type": "words", "words": first}))
+                .await;
+        }
+    }
+    client.send_example("end.json").await;
+    let transcript = client.until_closed().await;
+    assert_eq!(transcript.closed, Closed::Code(1000));
+    assert_same_lines(&transcript.pose_lines(), &expected);
+    let end = transcript.end().expect("an end message");
+    assert_eq!(end["frames"], expected.len());
+    assert!((end["audio_seconds"].as_f64().unwrap() - 1.8696875).abs() < 1e-9);
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn binary_poses_and_other_rotations_carry_the_same_values() {
+    let server = server(&[]).await;
+    let expected = generated_lines("tests/data/speech/bobby.wav", None, "quat_xyzw");
+    let mut client = Client::connect(&server.url()).await;
+    client
+        .send_json(
+            json!({"type": "start", "sample_rate": 48000, "encoding": "pcm_s16le",
+                          "pose_format": "binary", "rotation": "quat_xyzw"}),
+        )
+        .await;
+    let ready = client.json().await;
+    assert_eq!(ready["pose_format"], "binary");
+    client
+        .send_audio(&wav_bytes("tests/data/speech/bobby.wav"))
+        .await;
+    client.send_example("end.json").await;
+    let transcript = client.until_closed().await;
+    let frames = transcript.binary_frames();
+    assert_eq!(frames.len(), expected.len());
+    for (bytes, line) in frames.iter().zip(&expected) {
+        let pose: Value = serde_json::from_str(line).unwrap();
+        let floats: Vec<f32> = bytes[8..]
+            .chunks_exact(4)
+            .map(|b| f32::from_le_bytes(b.try_into().unwrap()))
+            .collect();
+        assert_eq!(u32::from_le_bytes(bytes[..4].try_into().unwrap()), 1);
+        assert_eq!(
+            u32::from_le_bytes(bytes[4..8].try_into().unwrap()) as u64,
+            pose["frame"].as_u64().unwrap()
+        );
+        assert_eq!(
+            floats[0] as f64,
+            pose["time"].as_f64().unwrap() as f32 as f64
+        );
+        let json_values: Vec<f32> = pose["root"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .chain(
+                pose["rotations"]
+                    .as_array()
+                    .unwrap()
+                    .iter()
+                    .flat_map(|r| r.as_array().unwrap()),
+            )
+            .map(|v| v.as_f64().unwrap() as f32)
+            .collect();
+        assert_eq!(&floats[1..], &json_values[..]);
+    }
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn a_hundred_concurrent_sessions_get_every_frame_in_order() {
+    let server = server(&[]).await;
+    let pcm = recell::audio::read_wav(Path::new("tests/data/speech/bobby.wav")).unwrap();
+    let expected: Vec<String> = generate(&model(), &pcm, None, RotationFormat::EulerZxyDeg)
+        .unwrap()
+        .poses
+        .iter()
+        .map(|p| p.to_json())
+        .collect();
+    let audio = Arc::new(wav_bytes("tests/data/speech/bobby.wav"));
+    let url = server.url();
+    let sessions: Vec<_> = (0..100)
+        .map(|index| {
+            let (audio, url) = (audio.clone(), url.clone());
+            tokio::spawn(async move {
+                let mut client = Client::connect(&url).await;
+                client.send_json(no_transcript()).await;
+                assert_eq!(client.json().await["type"], "ready");
+                // 20 ms chunks, each session cut differently.
+                let offset = 2 * (index * 97 % 960);
+                client.send_audio(&audio[..offset]).await;
+                for chunk in audio[offset..].chunks(1920) {
+                    client.send_audio(chunk).await;
+                }
+                client.send_example("end.json").await;
+                client.until_closed().await
+            })
+        })
+        .collect();
+    for session in sessions {
+        let transcript = session.await.unwrap();
+        assert_eq!(transcript.closed, Closed::Code(1000));
+        let lines = transcript.pose_lines();
+        let frames: Vec<u64> = lines
+            .iter()
+            .map(|l| {
+                serde_json::from_str::<Value>(l).unwrap()["frame"]
+                    .as_u64()
+                    .unwrap()
+            })
+            .collect();
+        assert_eq!(frames, (0..expected.len() as u64).collect::<Vec<_>>());
+        assert_same_lines(&lines, &expected);
+    }
+    assert_eq!(
+        server.metric("recell_sessions_completed_total").await,
+        100.0
+    );
+    assert_eq!(
+        server.metric("recell_frames_emitted_total").await,
+        100.0 * expected.len() as f64
+    );
+    assert_eq!(server.metric("recell_sessions_active").await, 0.0);
+    server.stop().await;
+}
+
+/// A message of the bad-input table.
+async fn send_case_message(client: &mut Client, message: &Value) {
+    if let Some(file) = message["example"].as_str() {
+        client.send_example(file).await;
+    } else if let Some(value) = message.get("json") {
+        client.send_json(value.clone()).await;
+    } else if let Some(text) = message["text"].as_str() {
+        client.send_text(text).await;
+    } else if let Some(bytes) = message["bytes"].as_u64() {
+        client.send_audio(&vec![0; bytes as usize]).await;
+    } else if let Some(seconds) = message["silence_seconds"].as_f64() {
+        client.send_audio(&silence_s16(48000, seconds)).await;
+    } else {
+        panic!("unknown message in bad-inputs.json: {message}");
+    }
+}
+
+#[tokio::test]
+async fn every_documented_bad_input_gets_its_error_and_close_code() {
+    let server = server(&[]).await;
+    let expected = generated_lines("tests/data/speech/mary.wav", None, "euler_zxy_deg");
+    // A good session streams at real-time pace through all the bad ones.
+    let good = {
+        let url = server.url();
+        tokio::spawn(async move {
+            let (mut client, _) = Client::open(&url, no_transcript()).await;
+            client
+                .send_paced(&wav_bytes("tests/data/speech/mary.wav"), 1920, 48000 * 2)
+                .await;
+            client.send_example("end.json").await;
+            client.until_closed().await
+        })
+    };
+    let table: Value =
+        serde_json::from_str(&std::fs::read_to_string("proto/examples/bad-inputs.json").unwrap())
+            .unwrap();
+    let cases = table["cases"].as_array().unwrap();
+    for case in cases {
+        let name = case["case"].as_str().unwrap();
+        let mut client = Client::connect(&server.url()).await;
+        for message in case["send"].as_array().unwrap() {
+            send_case_message(&mut client, message).await;
+        }
+        let transcript = client.until_closed().await;
+        let error = transcript
+            .error()
+            .unwrap_or_else(|| panic!("{name}: no error message in {:?}", transcript.messages));
+        assert_eq!(error["code"], case["error"], "{name}: {error}");
+        assert!(!error["message"].as_str().unwrap().is_empty(), "{name}");
+        let close = case["close"].as_u64().unwrap() as u16;
+        assert_eq!(transcript.closed, Closed::Code(close), "{name}");
+    }
+    let good = good.await.unwrap();
+    assert_eq!(good.closed, Closed::Code(1000));
+    assert_same_lines(&good.pose_lines(), &expected);
+    let mut failed = 0.0;
+    for code in cases.iter().map(|c| c["error"].as_str().unwrap()) {
+        failed += 1.0;
+        let counted = server
+            .metric(&format!(
+                "recell_sessions_failed_total{{reason=\"{code}\"}}"
+            ))
+            .await;
+        assert!(counted >= 1.0, "{code} not counted");
+    }
+    let codes: std::collections::BTreeSet<&str> =
+        cases.iter().map(|c| c["error"].as_str().unwrap()).collect();
+    let mut total = 0.0;
+    for code in codes {
+        total += server
+            .metric(&format!(
+                "recell_sessions_failed_total{{reason=\"{code}\"}}"
+            ))
+            .await;
+    }
+    assert_eq!(total, failed);
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn protocol_md_documents_every_error_and_close_code() {
+    let doc = std::fs::read_to_string("proto/PROTOCOL.md").unwrap();
+    for code in ErrorCode::ALL {
+        let row = format!("| `{}` | {} |", code.name(), code.close_code());
+        assert!(doc.contains(&row), "PROTOCOL.md lacks the row {row}");
+    }
+}
+
+#[tokio::test]
+async fn messages_at_the_size_limit_pass_and_one_byte_more_closes_1009() {
+    let server = server(&["--max-message-bytes", "16000"]).await;
+    let (mut client, _) = Client::open(&server.url(), example("start.json")).await;
+    client.send_audio(&vec![0; 16000]).await;
+    client.send_example("end.json").await;
+    let transcript = client.until_closed().await;
+    assert_eq!(transcript.closed, Closed::Code(1000));
+    assert_eq!(transcript.end().unwrap()["frames"], 5);
+
+    let (mut client, _) = Client::open(&server.url(), example("start.json")).await;
+    client.send_audio(&vec![0; 16002]).await;
+    let transcript = client.until_closed().await;
+    assert_eq!(transcript.error().unwrap()["code"], "message_too_large");
+    assert_eq!(transcript.closed, Closed::Code(1009));
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn session_length_limit_at_its_edge() {
+    let server = server(&["--max-session-seconds", "1"]).await;
+    let (mut client, _) = Client::open(&server.url(), example("start.json")).await;
+    client.send_audio(&silence_s16(48000, 1.0)).await;
+    client.send_example("end.json").await;
+    let transcript = client.until_closed().await;
+    assert_eq!(transcript.closed, Closed::Code(1000));
+    assert_eq!(transcript.end().unwrap()["frames"], 30);
+
+    let (mut client, _) = Client::open(&server.url(), example("start.json")).await;
+    client.send_audio(&silence_s16(48000, 1.0)).await;
+    client.send_audio(&[0, 0]).await;
+    let transcript = client.until_closed().await;
+    assert_eq!(transcript.error().unwrap()["code"], "session_too_long");
+    assert_eq!(transcript.closed, Closed::Code(4007));
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn sample_rate_and_channel_limits_at_their_edges() {
+    let server = server(&[
+        "--min-sample-rate",
+        "16000",
+        "--max-sample-rate",
+        "48000",
+        "--max-channels",
+        "2",
+    ])
+    .await;
+    for (rate, channels, accepted) in [
+        (16000, 1, true),
+        (48000, 2, true),
+        (15999, 1, false),
+        (48001, 1, false),
+        (16000, 3, false),
+    ] {
+        let mut client = Client::connect(&server.url()).await;
+        client
+            .send_json(json!({"type": "start", "sample_rate": rate, "encoding": "pcm_f32le", "channels": channels}))
+            .await;
+        let reply = client.json().await;
+        if accepted {
+            assert_eq!(reply["type"], "ready", "{rate} Hz, {channels} channel(s)");
+        } else {
+            assert_eq!(
+                reply["code"], "bad_start",
+                "{rate} Hz, {channels} channel(s)"
+            );
+        }
+    }
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn the_session_after_the_last_slot_is_refused_with_server_full() {
+    let server = server(&["--max-sessions", "2"]).await;
+    let (mut first, _) = Client::open(&server.url(), example("start.json")).await;
+    let _second = Client::open(&server.url(), example("start.json")).await;
+    assert_eq!(http_get(server.addr, "/readyz").await.0, 503);
+    let mut third = Client::connect(&server.url()).await;
+    let transcript = third.until_closed().await;
+    assert_eq!(transcript.error().unwrap()["code"], "server_full");
+    assert_eq!(transcript.closed, Closed::Code(4029));
+    // A slot that comes back is taken again.
+    first.send_example("end.json").await;
+    first.until_closed().await;
+    Client::open(&server.url(), example("start.json")).await;
+    assert_eq!(
+        server
+            .metric("recell_sessions_rejected_total{reason=\"server_full\"}")
+            .await,
+        1.0
+    );
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn a_silent_client_is_closed_after_the_idle_timeout() {
+    let server = server(&["--idle-timeout-seconds", "0.3"]).await;
+    let (mut client, _) = Client::open(&server.url(), example("start.json")).await;
+    // Audio every 0.1 s keeps the session; then silence ends it.
+    for _ in 0..6 {
+        client.send_audio(&silence_s16(48000, 0.1)).await;
+        tokio::time::sleep(Duration::from_millis(100)).await;
+    }
+    let waited = Instant::now();
+    let transcript = client.until_closed().await;
+    assert_eq!(transcript.error().unwrap()["code"], "idle_timeout");
+    assert_eq!(transcript.closed, Closed::Code(4008));
+    assert!(waited.elapsed() >= Duration::from_millis(190));
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn realtime_pacing_holds_poses_to_the_clock_and_refuses_audio_far_ahead() {
+    let server = server(&["--max-audio-lead-seconds", "1.5"]).await;
+    let start = json!({"type": "start", "sample_rate": 48000, "encoding": "pcm_s16le", "pacing": "realtime"});
+    // 1.19 s at once is within the lead; the poses then come at 30 fps.
+    let (mut client, _) = Client::open(&server.url(), start.clone()).await;
+    let sent = Instant::now();
+    client
+        .send_audio(&wav_bytes("tests/data/speech/bobby.wav"))
+        .await;
+    client.send_example("end.json").await;
+    let transcript = client.until_closed().await;
+    assert_eq!(transcript.closed, Closed::Code(1000));
+    let poses = transcript.poses_with_arrival();
+    assert!(!poses.is_empty());
+    for (pose, arrived) in &poses {
+        let frame = pose["frame"].as_u64().unwrap();
+        let due = Duration::from_secs_f64((frame + 1 + 34) as f64 / 30.0);
+        assert!(
+            *arrived >= sent + due - Duration::from_millis(5),
+            "frame {frame} came early"
+        );
+    }
+    // Two seconds at once are more than 1.5 s ahead.
+    let (mut client, _) = Client::open(&server.url(), start).await;
+    client.send_audio(&silence_s16(48000, 2.0)).await;
+    let transcript = client.until_closed().await;
+    assert_eq!(transcript.error().unwrap()["code"], "too_fast");
+    assert_eq!(transcript.closed, Closed::Code(4009));
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn a_client_that_stops_reading_is_closed_and_others_carry_on() {
+    let server = server(&["--outbound-queue", "16", "--write-timeout-seconds", "0.5"]).await;
+    let expected = generated_lines("tests/data/speech/bobby.wav", None, "euler_zxy_deg");
+    let (mut reader_gone, _) = Client::open(&server.url(), no_transcript()).await;
+    // Send a long stream and never read: the socket buffers fill, then the
+    // outbound queue; the server gives up on this client alone.
+    let stuck = tokio::spawn(async move {
+        let minute = silence_s16(48000, 1.0);
+        for _ in 0..3600 {
+            if !reader_gone.try_send_audio(&minute).await {
+                return true;
+            }
+        }
+        false
+    });
+    let (mut good, _) = Client::open(&server.url(), no_transcript()).await;
+    good.send_audio(&wav_bytes("tests/data/speech/bobby.wav"))
+        .await;
+    good.send_example("end.json").await;
+    let transcript = good.until_closed().await;
+    assert_same_lines(&transcript.pose_lines(), &expected);
+    assert!(
+        stuck.await.unwrap(),
+        "the server never dropped the client that does not read"
+    );
+    assert_eq!(
+        server
+            .metric("recell_sessions_failed_total{reason=\"slow_reader\"}")
+            .await,
+        1.0
+    );
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn an_abrupt_disconnect_ends_only_that_session() {
+    let server = server(&[]).await;
+    let expected = generated_lines("tests/data/speech/bobby.wav", None, "euler_zxy_deg");
+    let (mut quitter, _) = Client::open(&server.url(), no_transcript()).await;
+    quitter
+        .send_audio(&wav_bytes("tests/data/speech/mary.wav"))
+        .await;
+    drop(quitter);
+    let (mut good, _) = Client::open(&server.url(), no_transcript()).await;
+    good.send_audio(&wav_bytes("tests/data/speech/bobby.wav"))
+        .await;
+    good.send_example("end.json").await;
+    assert_same_lines(&good.until_closed().await.pose_lines(), &expected);
+    server.wait_for_metric("recell_sessions_active", 0.0).await;
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn api_keys_from_header_or_token() {
+    let server = server(&["--api-keys", "alpha,beta"]).await;
+    let url = server.url();
+    let refused = Client::refused(&url, &[]).await;
+    assert_eq!(refused.0, 401);
+    assert_eq!(
+        serde_json::from_str::<Value>(&refused.1).unwrap()["code"],
+        "unauthorized"
+    );
+    assert_eq!(
+        Client::refused(&url, &[("authorization", "Bearer gamma")])
+            .await
+            .0,
+        401
+    );
+    assert_eq!(
+        Client::refused(&format!("{url}?token=alph"), &[]).await.0,
+        401
+    );
+    for (url, headers) in [
+        (url.clone(), vec![("authorization", "Bearer beta")]),
+        (format!("{url}?token=alpha"), vec![]),
+    ] {
+        Client::open_with(&url, &headers, example("start.json")).await;
+    }
+    assert_eq!(
+        server
+            .metric("recell_sessions_rejected_total{reason=\"unauthorized\"}")
+            .await,
+        3.0
+    );
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn pages_from_other_origins_are_refused_unless_listed() {
+    let server = server(&["--allowed-origins", "https://game.example"]).await;
+    let url = server.url();
+    let own = format!("http://{}", server.addr);
+    for (origin, allowed) in [
+        (own.as_str(), true),
+        ("https://game.example", true),
+        ("https://evil.example", false),
+    ] {
+        let headers = [("origin", origin)];
+        if allowed {
+            Client::open_with(&url, &headers, example("start.json")).await;
+        } else {
+            assert_eq!(Client::refused(&url, &headers).await.0, 403, "{origin}");
+        }
+    }
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn http_endpoints() {
+    let server = server(&[]).await;
+    assert_eq!(
+        http_get(server.addr, "/healthz").await,
+        (200, "ok\n".to_string())
+    );
+    assert_eq!(
+        http_get(server.addr, "/readyz").await,
+        (200, "ready\n".to_string())
+    );
+    let (status, body) = http_get(server.addr, "/v1/model").await;
+    assert_eq!(status, 200);
+    let model: Value = serde_json::from_str(&body).unwrap();
+    assert_eq!(model["name"], "default");
+    assert_eq!(model["latency_frames"], 34);
+    assert_eq!(model["skeleton"]["joints"].as_array().unwrap().len(), 83);
+    let (status, page) = http_get(server.addr, "/").await;
+    assert_eq!(status, 200);
+    assert!(page.contains("/v1/stream"));
+    let metrics = server.metrics().await;
+    for family in [
+        "recell_sessions_active",
+        "recell_step_batch_size",
+        "recell_added_latency_seconds",
+    ] {
+        assert!(
+            metrics.contains(&format!("# TYPE {family}")),
+            "{family} missing:\n{metrics}"
+        );
+    }
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn shutdown_finishes_open_sessions_and_refuses_new_ones() {
+    let server = server(&["--grace-seconds", "30"]).await;
+    let pcm = recell::audio::read_wav(Path::new("tests/data/speech/mary.wav")).unwrap();
+    let mut clients = Vec::new();
+    for _ in 0..3 {
+        let (mut client, _) = Client::open(&server.url(), no_transcript()).await;
+        client
+            .send_audio(&wav_bytes("tests/data/speech/mary.wav"))
+            .await;
+        clients.push(client);
+    }
+    // A session's first pose means the server has read its audio.
+    let mut first_poses = Vec::new();
+    for client in &mut clients {
+        first_poses.push(client.next().await);
+    }
+    let addr = server.addr;
+    let url = server.url();
+    let stopped = server.stop_in_background();
+    let expected: Vec<String> = generate(&model(), &pcm, None, RotationFormat::EulerZxyDeg)
+        .unwrap()
+        .poses
+        .iter()
+        .map(|p| p.to_json())
+        .collect();
+    for (client, first) in clients.iter_mut().zip(first_poses) {
+        let transcript = client.until_closed().await;
+        let warning = transcript
+            .messages
+            .iter()
+            .find(|m| m["type"] == "warning")
+            .unwrap();
+        assert_eq!(warning["code"], "going_away");
+        let mut lines = vec![first.text()];
+        lines.extend(transcript.pose_lines());
+        assert_same_lines(&lines, &expected);
+        assert!(transcript.end().is_some());
+        assert_eq!(transcript.closed, Closed::Code(1001));
+    }
+    stopped.await.unwrap().unwrap();
+    assert!(
+        tokio::net::TcpStream::connect(addr).await.is_err(),
+        "still listening at {url}"
+    );
+}
+
+/// Equal line lists; on failure says where they part, without printing
+/// thousands of numbers.
+fn assert_same_lines(actual: &[String], expected: &[String]) {
+    let short = |line: Option<&String>| line.map(|l| l.chars().take(160).collect::<String>());
+    if let Some(at) =
+        (0..actual.len().max(expected.len())).find(|&i| actual.get(i) != expected.get(i))
+    {
+        panic!(
+            "{} lines, {} expected; first difference at line {at}:\n  got      {:?}\n  expected {:?}",
+            actual.len(),
+            expected.len(),
+            short(actual.get(at)),
+            short(expected.get(at))
+        );
+    }
+}
