@@ -2,6 +2,9 @@
 //! stops, a tokio-tungstenite client that records everything it receives,
 //! a bare HTTP GET, and audio helpers.
 
+// Each test crate that includes this module uses a part of it.
+#![allow(dead_code)]
+
 use std::net::SocketAddr;
 use std::path::Path;
 use std::sync::Arc;
