@@ -10,6 +10,7 @@ use clap::{Parser, Subcommand};
 
 use crate::array::Matrix;
 use crate::audio::{MfccConfig, read_wav};
+use crate::client::load::{LoadPlan, Progress as LoadProgress};
 use crate::dataset::{self, Progress};
 use crate::error::{FileError, create_file};
 use crate::features::SpeechFeatures;
@@ -133,6 +134,41 @@ pub enum Command {
         #[arg(long)]
         check: bool,
     },
+    /// Load-test a server: concurrent sessions stream a WAV at real-time pace
+    /// in 20 ms chunks; reports the latency the server adds per frame
+    /// (p50/p90/p99/max), late, missing and duplicated frames, errors and
+    /// refusals.
+    Load {
+        /// The server's stream URL.
+        #[arg(
+            long,
+            env = "RECELL_URL",
+            default_value = "ws://127.0.0.1:8080/v1/stream"
+        )]
+        url: String,
+        /// Concurrent sessions (with --ramp: the first count tried).
+        #[arg(long, default_value_t = 10)]
+        sessions: usize,
+        /// Seconds each session streams.
+        #[arg(long, default_value_t = 30.0)]
+        duration: f64,
+        /// The speech to stream (a WAV file; looped to fill the duration).
+        #[arg(long, default_value = "tests/data/speech/mary.wav")]
+        wav: PathBuf,
+        /// Its words (.tsv or .TextGrid), sent with each loop.
+        #[arg(long)]
+        words: Option<PathBuf>,
+        /// Find the largest session count that keeps p99 under 33 ms with
+        /// nothing lost: double from --sessions, then bisect.
+        #[arg(long)]
+        ramp: bool,
+        /// Write the report (with --ramp: every run) as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// API key, sent as `Authorization: Bearer KEY`.
+        #[arg(long, env = "RECELL_API_KEY", hide_env_values = true)]
+        api_key: Option<String>,
+    },
     /// Measure inference on one thread: per-tick time of the graphs and of
     /// the whole session pipeline at each batch size, and the real-time
     /// sessions per core that follow (benches/BENCHMARKS.md).
@@ -192,6 +228,19 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Positions { file, output } => positions(&file, &output),
         Command::Serve { config, check } => serve(config, check),
+        Command::Load {
+            url,
+            sessions,
+            duration,
+            wav,
+            words,
+            ramp,
+            json,
+            api_key,
+        } => {
+            let plan = load_plan(url, sessions, duration, &wav, words.as_deref(), api_key)?;
+            load(plan, ramp, json.as_deref())
+        }
         Command::Bench {
             bundle,
             speech,
@@ -310,6 +359,84 @@ fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
     })
 }
 
+fn load_plan(
+    url: String,
+    sessions: usize,
+    duration: f64,
+    wav: &Path,
+    words: Option<&Path>,
+    api_key: Option<String>,
+) -> anyhow::Result<LoadPlan> {
+    anyhow::ensure!(sessions > 0, "--sessions must be at least 1");
+    anyhow::ensure!(
+        duration.is_finite() && duration > 0.0,
+        "--duration must be a positive number of seconds, not {duration}"
+    );
+    let pcm = read_wav(wav)?;
+    let samples = pcm
+        .samples
+        .iter()
+        .map(|s| (s.clamp(-1.0, 1.0) * 32767.0).round() as i16)
+        .collect();
+    Ok(LoadPlan {
+        url,
+        api_key,
+        sessions,
+        duration: std::time::Duration::from_secs_f64(duration),
+        samples: Arc::new(samples),
+        sample_rate: pcm.sample_rate,
+        words: words.map(read_transcript).transpose()?.map(Arc::new),
+        chunk: std::time::Duration::from_millis(20),
+    })
+}
+
+fn load(plan: LoadPlan, ramp: bool, json: Option<&Path>) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    let output = runtime.block_on(async {
+        if ramp {
+            let (largest, runs) = crate::client::load::ramp(&plan, 1, |report| {
+                eprintln!("{}", report.summary_line());
+            })
+            .await;
+            match largest {
+                Some(n) => eprintln!("largest session count holding p99 < 33 ms: {n}"),
+                None => eprintln!("no session count held p99 < 33 ms"),
+            }
+            serde_json::json!({"largest_holding": largest, "runs": runs})
+        } else {
+            let progress = Arc::new(LoadProgress::default());
+            let ticker = tokio::spawn(report_progress(progress.clone(), plan.sessions));
+            let report = crate::client::load::run(&plan, progress).await;
+            ticker.abort();
+            eprintln!("{}", report.summary_line());
+            serde_json::to_value(&report).expect("a report serialises")
+        }
+    });
+    if let Some(path) = json {
+        std::fs::write(path, format!("{output:#}\n"))
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
+/// A progress line every two seconds.
+async fn report_progress(progress: Arc<LoadProgress>, sessions: usize) {
+    use std::sync::atomic::Ordering;
+    let started = tokio::time::Instant::now();
+    let mut ticks = tokio::time::interval(std::time::Duration::from_secs(2));
+    ticks.tick().await;
+    loop {
+        ticks.tick().await;
+        let frames = progress.frames.load(Ordering::Relaxed);
+        let done = progress.sessions_done.load(Ordering::Relaxed);
+        let seconds = started.elapsed().as_secs_f64();
+        eprintln!(
+            "{seconds:5.0} s: {frames} poses received ({:.0}/s), {done} of {sessions} sessions done",
+            frames as f64 / seconds
+        );
+    }
+}
+
 /// Completes on SIGINT (Ctrl-C) or SIGTERM.
 async fn shutdown_signal() {
     let interrupt = tokio::signal::ctrl_c();
@@ -330,8 +457,10 @@ async fn shutdown_signal() {
 fn init_logging(format: LogFormat) {
     let filter = tracing_subscriber::EnvFilter::try_from_env("RECELL_LOG")
         .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    use std::io::IsTerminal;
     let builder = tracing_subscriber::fmt()
         .with_env_filter(filter)
+        .with_ansi(std::io::stderr().is_terminal())
         .with_writer(std::io::stderr);
     match format {
         LogFormat::Text => builder.init(),

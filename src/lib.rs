@@ -6,12 +6,13 @@
 //! Python training side can never compute features differently: training calls
 //! the `recell` binary (`recell features`, `recell dataset`) to turn data into
 //! arrays. The compute modules (`audio`, `text`, `motion`) are synchronous and
-//! pure; only `engine` (threads) and `server` (sockets, clocks) are not.
+//! pure; only `engine` (threads), `server` and `client` (sockets, clocks) are not.
 
 pub mod array;
 pub mod audio;
 pub mod bench;
 pub mod cli;
+pub mod client;
 pub mod dataset;
 pub mod engine;
 pub mod error;

@@ -14,6 +14,7 @@ use serde_json::{Value, json};
 use tokio::time::Instant;
 
 use client::{Client, Closed, TestServer, example, http_get, silence_s16, wav_bytes};
+use recell::client::load::LoadPlan;
 use recell::model::Model;
 use recell::server::ServerConfig;
 use recell::server::protocol::ErrorCode;
@@ -654,6 +655,46 @@ async fn shutdown_finishes_open_sessions_and_refuses_new_ones() {
         tokio::net::TcpStream::connect(addr).await.is_err(),
         "still listening at {url}"
     );
+}
+
+#[tokio::test]
+async fn the_load_generator_accounts_for_every_frame_of_every_session() {
+    let server = server(&[]).await;
+    let pcm = recell::audio::read_wav(Path::new("tests/data/speech/bobby.wav")).unwrap();
+    let plan = LoadPlan {
+        url: server.url(),
+        api_key: None,
+        sessions: 4,
+        duration: Duration::from_secs(2),
+        samples: Arc::new(
+            pcm.samples
+                .iter()
+                .map(|s| (s * 32767.0).round() as i16)
+                .collect(),
+        ),
+        sample_rate: pcm.sample_rate,
+        words: None,
+        chunk: Duration::from_millis(20),
+    };
+    let report = recell::client::load::run(&plan, Default::default()).await;
+    assert!(report.errors.is_empty(), "{:?}", report.errors);
+    assert_eq!(report.completed, 4);
+    // 2 s at 30 fps, each frame once; all but the tail timed.
+    assert_eq!(report.frames_expected, 4 * 60);
+    assert_eq!(report.frames_received, 4 * 60);
+    assert_eq!(
+        (
+            report.frames_missing,
+            report.frames_duplicated,
+            report.frames_out_of_order
+        ),
+        (0, 0, 0)
+    );
+    assert_eq!(report.live_frames + report.tail_frames, 4 * 60);
+    assert_eq!(report.tail_frames, 4 * 34);
+    assert!(report.p50_ms <= report.p99_ms && report.p99_ms <= report.max_ms);
+    assert_eq!(server.metric("recell_frames_emitted_total").await, 240.0);
+    server.stop().await;
 }
 
 /// Equal line lists; on failure says where they part, without printing
