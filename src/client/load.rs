@@ -257,7 +257,8 @@ async fn run_session(plan: &LoadPlan, progress: &Progress) -> SessionResult {
             .expect("a key is header text");
         request.headers_mut().insert("authorization", value);
     }
-    let socket = match tokio_tungstenite::connect_async(request).await {
+    // Nagle's algorithm would hold 20 ms chunks back (see the server).
+    let socket = match tokio_tungstenite::connect_async_with_config(request, None, true).await {
         Ok((socket, _)) => socket,
         Err(error) => {
             result.rejected = true;
