@@ -12,7 +12,7 @@
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
-use std::sync::mpsc::{self, Receiver, Sender, TryRecvError};
+use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
 use std::thread::JoinHandle;
 use std::time::{Duration, Instant};
 
@@ -74,6 +74,30 @@ enum Command {
     Stop,
 }
 
+/// How the engine runs.
+#[derive(Clone)]
+pub struct EngineOptions {
+    /// Inference threads (at least one); sessions are spread over them.
+    pub threads: usize,
+    /// How long a due step may wait for other sessions' steps to join its
+    /// batch, when not every session is due. Steps of real-time streams
+    /// fall due one by one; a batch of many costs far less per step than
+    /// many batches of one (benches/BENCHMARKS.md), so a few milliseconds
+    /// of waiting buys capacity. Zero: step as soon as anything is due.
+    pub batch_window: Duration,
+    pub observer: Arc<dyn TickObserver>,
+}
+
+impl Default for EngineOptions {
+    fn default() -> Self {
+        Self {
+            threads: 1,
+            batch_window: Duration::ZERO,
+            observer: Arc::new(()),
+        }
+    }
+}
+
 /// The inference threads.
 pub struct Engine {
     model: Arc<Model>,
@@ -87,25 +111,27 @@ struct Worker {
 }
 
 impl Engine {
-    /// Starts `threads` inference threads (at least one) on `model`.
+    /// Starts `threads` inference threads (at least one) on `model`, with
+    /// the default options otherwise.
     pub fn start(model: Arc<Model>, threads: usize) -> Result<Engine, ModelError> {
-        Self::start_observed(model, threads, Arc::new(()))
+        Self::with_options(
+            model,
+            EngineOptions {
+                threads,
+                ..EngineOptions::default()
+            },
+        )
     }
 
-    /// As `start`, telling `observer` about every tick.
-    pub fn start_observed(
-        model: Arc<Model>,
-        threads: usize,
-        observer: Arc<dyn TickObserver>,
-    ) -> Result<Engine, ModelError> {
-        let workers = (0..threads.max(1))
+    pub fn with_options(model: Arc<Model>, options: EngineOptions) -> Result<Engine, ModelError> {
+        let workers = (0..options.threads.max(1))
             .map(|index| {
                 let inference = model.inference()?;
                 let (commands, inbox) = mpsc::channel();
-                let observer = observer.clone();
+                let worker = WorkerLoop::new(inference, inbox, &options);
                 let thread = std::thread::Builder::new()
                     .name(format!("recell-engine-{index}"))
-                    .spawn(move || WorkerLoop::new(inference, inbox, observer).run())
+                    .spawn(move || worker.run())
                     .expect("the OS starts a thread");
                 Ok(Worker {
                     commands,
@@ -215,44 +241,80 @@ struct WorkerLoop {
     live: Vec<Live>,
     batcher: Batcher,
     observer: Arc<dyn TickObserver>,
+    batch_window: Duration,
     open: bool,
 }
 
+/// How long `apply_commands` may wait for the first command.
+enum Wait {
+    Forever,
+    Until(Instant),
+    No,
+}
+
 impl WorkerLoop {
-    fn new(
-        inference: Inference,
-        inbox: Receiver<Command>,
-        observer: Arc<dyn TickObserver>,
-    ) -> Self {
+    fn new(inference: Inference, inbox: Receiver<Command>, options: &EngineOptions) -> Self {
         Self {
             inference,
             inbox,
             live: Vec::new(),
             batcher: Batcher::default(),
-            observer,
+            observer: options.observer.clone(),
+            batch_window: options.batch_window,
             open: true,
         }
     }
 
+    /// Applies commands and runs batches: idle, it waits for a command;
+    /// with steps due, it gathers for up to the batch window (unless every
+    /// session is due already), then runs one batch.
     fn run(mut self) {
+        let mut gathering_since = None;
         while self.open || !self.live.is_empty() {
-            let busy = self.live.iter().any(|l| l.session.has_due_step());
-            self.apply_commands(!busy);
+            let due = self
+                .live
+                .iter()
+                .filter(|l| l.session.has_due_step())
+                .count();
+            if due == 0 {
+                if !self.open {
+                    break;
+                }
+                gathering_since = None;
+                self.apply_commands(Wait::Forever);
+                // Input alone can finish a session (an end with no frame to
+                // compute) or raise warnings.
+                self.deliver();
+                continue;
+            }
+            let deadline = *gathering_since.get_or_insert_with(Instant::now) + self.batch_window;
+            if due < self.live.len() && self.open && Instant::now() < deadline {
+                self.apply_commands(Wait::Until(deadline));
+                continue;
+            }
+            self.apply_commands(Wait::No);
             self.step_batch();
             self.deliver();
-            if !self.open && !self.live.iter().any(|l| l.session.has_due_step()) {
-                break;
-            }
+            gathering_since = None;
         }
     }
 
-    /// Applies every waiting command; when idle, first waits for one.
-    fn apply_commands(&mut self, wait: bool) {
-        if wait && self.open {
-            match self.inbox.recv() {
-                Ok(command) => self.apply(command),
-                Err(_) => self.open = false,
-            }
+    /// Applies every waiting command, first waiting for one as `wait` says.
+    fn apply_commands(&mut self, wait: Wait) {
+        let first = match wait {
+            Wait::Forever => self
+                .inbox
+                .recv()
+                .map_err(|_| RecvTimeoutError::Disconnected),
+            Wait::Until(deadline) => self
+                .inbox
+                .recv_timeout(deadline.saturating_duration_since(Instant::now())),
+            Wait::No => Err(RecvTimeoutError::Timeout),
+        };
+        match first {
+            Ok(command) => self.apply(command),
+            Err(RecvTimeoutError::Disconnected) => self.open = false,
+            Err(RecvTimeoutError::Timeout) => {}
         }
         loop {
             match self.inbox.try_recv() {

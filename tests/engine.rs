@@ -4,6 +4,7 @@
 use std::path::Path;
 use std::sync::Arc;
 use std::sync::mpsc::{self, Receiver};
+use std::time::Duration;
 
 use recell::audio::{Pcm, read_wav};
 use recell::engine::{Engine, Event, SessionFailure};
@@ -106,5 +107,24 @@ fn sessions_joining_and_leaving_do_not_disturb_each_other() {
     match bad_events.recv().unwrap() {
         Event::Failed(SessionFailure::Input(SessionError::WordsWithoutTranscript)) => {}
         other => panic!("{other:?}"),
+    }
+}
+
+#[test]
+fn a_session_ended_before_any_frame_still_gets_its_end() {
+    let engine = Engine::start(model(), 1).unwrap();
+    let (sink, events) = mpsc::channel();
+    let session = engine
+        .open(SessionOptions::new(16000, false), sink)
+        .unwrap();
+    session.push_audio(vec![0.0; 100]);
+    session.finish();
+    match events.recv_timeout(Duration::from_secs(30)).unwrap() {
+        Event::Warning(warning) => assert_eq!(warning.code.name(), "too_short"),
+        other => panic!("expected the too_short warning, got {other:?}"),
+    }
+    match events.recv_timeout(Duration::from_secs(30)).unwrap() {
+        Event::End(summary) => assert_eq!(summary.frames, 0),
+        other => panic!("expected the end, got {other:?}"),
     }
 }

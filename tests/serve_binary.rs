@@ -56,6 +56,18 @@ fn a_bad_configuration_is_refused_by_check() {
     );
 }
 
+#[test]
+fn limits_are_read_from_the_environment_too() {
+    let output = Command::new(BINARY)
+        .args(["serve", "--check"])
+        .env("RECELL_MAX_SESSIONS", "0")
+        .output()
+        .unwrap();
+    assert!(!output.status.success());
+    let said = String::from_utf8(output.stderr).unwrap();
+    assert!(said.contains("--max-sessions must be at least 1"), "{said}");
+}
+
 #[tokio::test]
 async fn json_logs_carry_a_span_per_session_and_sigterm_drains() {
     let mut server = Command::new(BINARY)

@@ -437,6 +437,17 @@ async fn a_silent_client_is_closed_after_the_idle_timeout() {
 }
 
 #[tokio::test]
+async fn the_server_pings_idle_sessions() {
+    let server = server(&["--ping-seconds", "0.2"]).await;
+    let (mut client, _) = Client::open(&server.url(), example("start.json")).await;
+    let waited = Instant::now();
+    client.wait_for_ping().await;
+    assert!(waited.elapsed() >= Duration::from_millis(150));
+    client.wait_for_ping().await;
+    server.stop().await;
+}
+
+#[tokio::test]
 async fn realtime_pacing_holds_poses_to_the_clock_and_refuses_audio_far_ahead() {
     let server = server(&["--max-audio-lead-seconds", "1.5"]).await;
     let start = json!({"type": "start", "sample_rate": 48000, "encoding": "pcm_s16le", "pacing": "realtime"});

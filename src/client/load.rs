@@ -25,8 +25,9 @@ use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
 use crate::text::WordSpan;
 
-/// Latency a live frame may add and still count as on time: one frame.
-pub const ON_TIME_SECONDS: f64 = 1.0 / 30.0;
+/// Latency a live frame may add and still count as on time: 33 ms, one
+/// frame at 30 fps rounded down.
+pub const ON_TIME_SECONDS: f64 = 0.033;
 
 /// One load run.
 #[derive(Debug, Clone)]
@@ -99,7 +100,7 @@ impl LoadReport {
     pub fn summary_line(&self) -> String {
         format!(
             "{} sessions x {:.0} s: p50 {:.1} ms, p90 {:.1} ms, p99 {:.1} ms, max {:.1} ms, \
-             {} of {} live frames late (>33 ms); {} received of {} ({} missing, {} duplicated); \
+             {} of {} live frames late (> 33 ms); {} received of {} ({} missing, {} duplicated); \
              tail: {} frames, up to {:.0} ms after end; {} rejected, {} errors{}",
             self.sessions,
             self.duration_seconds,

@@ -25,6 +25,10 @@ pub struct ServerConfig {
     /// Inference threads; each batches the steps of its sessions.
     #[arg(long, env = "RECELL_ENGINE_THREADS", default_value_t = 1)]
     pub engine_threads: usize,
+    /// Milliseconds a due step may wait for other sessions' steps to join
+    /// its batch (more sessions per core for a little latency; 0: none).
+    #[arg(long, env = "RECELL_BATCH_WINDOW_MS", default_value_t = 0.0)]
+    pub batch_window_ms: f64,
     /// API keys that may open sessions (comma-separated). None: no key is
     /// asked for. Clients send `Authorization: Bearer KEY`, or `?token=KEY`
     /// where they cannot set headers (browsers).
@@ -193,6 +197,10 @@ impl ServerConfig {
         <Flags as clap::Parser>::try_parse_from(flags).map(|f| f.config)
     }
 
+    pub fn batch_window(&self) -> Duration {
+        Duration::from_secs_f64(self.batch_window_ms / 1000.0)
+    }
+
     pub fn grace(&self) -> Duration {
         Duration::from_secs_f64(self.grace_seconds)
     }
@@ -200,6 +208,12 @@ impl ServerConfig {
     pub fn check(&self) -> Result<(), String> {
         if self.engine_threads == 0 {
             return Err("--engine-threads must be at least 1".into());
+        }
+        if !(0.0..=1000.0).contains(&self.batch_window_ms) {
+            return Err(format!(
+                "--batch-window-ms {} must lie within 0..=1000",
+                self.batch_window_ms
+            ));
         }
         if self.api_keys.iter().any(|k| k.trim().is_empty()) {
             return Err("--api-keys holds an empty key".into());

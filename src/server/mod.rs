@@ -43,7 +43,7 @@ use tracing::{info, warn};
 pub use config::{Limits, LogFormat, ServerConfig};
 pub use metrics::Metrics;
 
-use crate::engine::Engine;
+use crate::engine::{Engine, EngineOptions};
 use crate::model::Model;
 use crate::stream::RotationFormat;
 
@@ -112,7 +112,14 @@ pub async fn run(
 ) -> anyhow::Result<()> {
     config.check().map_err(anyhow::Error::msg)?;
     let metrics = Arc::new(Metrics::new());
-    let engine = Engine::start_observed(model.clone(), config.engine_threads, metrics.clone())?;
+    let engine = Engine::with_options(
+        model.clone(),
+        EngineOptions {
+            threads: config.engine_threads,
+            batch_window: config.batch_window(),
+            observer: metrics.clone(),
+        },
+    )?;
     let web = web_dir(config.web.as_deref());
     let state = Arc::new(AppState {
         slots: Arc::new(Semaphore::new(config.limits.max_sessions)),

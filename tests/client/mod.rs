@@ -236,6 +236,17 @@ impl Client {
         }
     }
 
+    /// Waits for the server's keepalive ping, skipping data messages.
+    pub async fn wait_for_ping(&mut self) {
+        loop {
+            match self.ws.next().await {
+                Some(Ok(Message::Ping(_))) => return,
+                Some(Ok(_)) => continue,
+                other => panic!("no ping before {other:?}"),
+            }
+        }
+    }
+
     /// The next data message or the close.
     pub async fn next(&mut self) -> Received {
         loop {
