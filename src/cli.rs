@@ -11,6 +11,7 @@ use clap::{Parser, Subcommand};
 use crate::array::Matrix;
 use crate::audio::{MfccConfig, read_wav};
 use crate::client::load::{LoadPlan, Progress as LoadProgress};
+use crate::client::stream::StreamPlan;
 use crate::dataset::{self, Progress};
 use crate::error::{FileError, create_file};
 use crate::features::SpeechFeatures;
@@ -134,6 +135,38 @@ pub enum Command {
         #[arg(long)]
         check: bool,
     },
+    /// Stream a recording to a server and save the poses it sends back: at
+    /// real-time pace in 20 ms chunks (as a live source would) or as fast as
+    /// the server takes it. Shows progress and the added latency as it goes.
+    Stream {
+        /// The recording: a WAV file (any rate, any channel count).
+        audio: PathBuf,
+        /// Its words (.tsv or .TextGrid), sent before the audio.
+        #[arg(long)]
+        words: Option<PathBuf>,
+        /// The server's stream URL.
+        #[arg(
+            long,
+            env = "RECELL_URL",
+            default_value = "ws://127.0.0.1:8080/v1/stream"
+        )]
+        url: String,
+        /// realtime: 20 ms of audio every 20 ms; asap: as fast as the server reads.
+        #[arg(long, value_enum, default_value = "realtime")]
+        pace: crate::client::stream::Pace,
+        /// Write the poses as BVH on the server's skeleton.
+        #[arg(long)]
+        bvh: Option<PathBuf>,
+        /// Write the poses as JSON lines (one `pose` message per frame).
+        #[arg(long)]
+        jsonl: Option<PathBuf>,
+        /// Rotation format of the JSON lines.
+        #[arg(long, default_value = "euler_zxy_deg", value_parser = parse_rotation)]
+        rotation: RotationFormat,
+        /// API key, sent as `Authorization: Bearer KEY`.
+        #[arg(long, env = "RECELL_API_KEY", hide_env_values = true)]
+        api_key: Option<String>,
+    },
     /// Load-test a server: concurrent sessions stream a WAV at real-time pace
     /// in 20 ms chunks; reports the latency the server adds per frame
     /// (p50/p90/p99/max), late, missing and duplicated frames, errors and
@@ -228,6 +261,28 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
         }
         Command::Positions { file, output } => positions(&file, &output),
         Command::Serve { config, check } => serve(config, check),
+        Command::Stream {
+            audio,
+            words,
+            url,
+            pace,
+            bvh,
+            jsonl,
+            rotation,
+            api_key,
+        } => {
+            let pcm = read_wav(&audio)?;
+            let plan = StreamPlan {
+                url,
+                api_key,
+                samples: pcm.samples,
+                sample_rate: pcm.sample_rate,
+                words: words.as_deref().map(read_transcript).transpose()?,
+                pace,
+                rotation,
+            };
+            stream_recording(&plan, bvh.as_deref(), jsonl.as_deref())
+        }
         Command::Load {
             url,
             sessions,
@@ -357,6 +412,60 @@ fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
         println!("recell serving model {name:?} at http://{addr}/ (stream: ws://{addr}/v1/stream)");
         crate::server::run(config, model, listener, shutdown_signal()).await
     })
+}
+
+fn stream_recording(
+    plan: &StreamPlan,
+    bvh: Option<&Path>,
+    jsonl: Option<&Path>,
+) -> anyhow::Result<()> {
+    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    let mut last_report = std::time::Instant::now();
+    let streamed = runtime.block_on(crate::client::stream::stream(plan, |status| {
+        if last_report.elapsed() >= std::time::Duration::from_secs(1) {
+            last_report = std::time::Instant::now();
+            let latency = status.latency.map_or(String::new(), |l| {
+                format!(", added latency {:.1} ms", l.as_secs_f64() * 1e3)
+            });
+            eprintln!("{} frames{latency}", status.frames);
+        }
+    }))?;
+    for warning in &streamed.warnings {
+        eprintln!("warning ({warning})");
+    }
+    if let Some(path) = jsonl {
+        write_jsonl(&streamed.poses, path)?;
+    }
+    if let Some(path) = bvh {
+        let frames = streamed
+            .poses
+            .iter()
+            .flat_map(|p| frame_from_pose_features(&streamed.skeleton, &p.features))
+            .collect();
+        Motion::new(streamed.skeleton.clone(), 1.0 / streamed.fps, frames).write(path)?;
+    }
+    let mut latencies = streamed.latencies.clone();
+    latencies.sort_by(f64::total_cmp);
+    let at = |q: f64| {
+        latencies
+            .get(((q * latencies.len() as f64) as usize).min(latencies.len().saturating_sub(1)))
+    };
+    let latency = match (at(0.5), at(0.99), latencies.last()) {
+        (Some(p50), Some(p99), Some(max)) => format!(
+            "; added latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+            p50 * 1e3,
+            p99 * 1e3,
+            max * 1e3
+        ),
+        _ => String::new(),
+    };
+    eprintln!(
+        "streamed {:.2} s of audio: {} frames, {} warning(s){latency}",
+        streamed.audio_seconds,
+        streamed.poses.len(),
+        streamed.warnings.len()
+    );
+    Ok(())
 }
 
 fn load_plan(

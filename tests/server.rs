@@ -708,6 +708,103 @@ async fn the_load_generator_accounts_for_every_frame_of_every_session() {
     server.stop().await;
 }
 
+/// `recell stream` run as a process against the server.
+async fn recell_stream(args: Vec<String>) -> std::process::Output {
+    tokio::task::spawn_blocking(move || {
+        std::process::Command::new(env!("CARGO_BIN_EXE_recell"))
+            .arg("stream")
+            .args(args)
+            .output()
+            .unwrap()
+    })
+    .await
+    .unwrap()
+}
+
+#[tokio::test]
+async fn recell_stream_writes_exactly_what_generate_writes() {
+    let server = server(&[]).await;
+    let out = tempfile::tempdir().unwrap();
+    let path = |name: &str| out.path().join(name).display().to_string();
+    let (wav, words) = (
+        "tests/data/speech/mary.wav",
+        "tests/data/speech/mary.TextGrid",
+    );
+    for target in ["generated.jsonl", "generated.bvh"] {
+        let status = std::process::Command::new(env!("CARGO_BIN_EXE_recell"))
+            .args([
+                "generate",
+                wav,
+                "--words",
+                words,
+                "--rotation",
+                "quat_xyzw",
+                "-o",
+                &path(target),
+            ])
+            .status()
+            .unwrap();
+        assert!(status.success());
+    }
+    for pace in ["realtime", "asap"] {
+        let output = recell_stream(
+            [
+                wav,
+                "--words",
+                words,
+                "--url",
+                &server.url(),
+                "--pace",
+                pace,
+                "--rotation",
+                "quat_xyzw",
+            ]
+            .into_iter()
+            .map(String::from)
+            .chain([
+                "--jsonl".into(),
+                path("streamed.jsonl"),
+                "--bvh".into(),
+                path("streamed.bvh"),
+            ])
+            .collect(),
+        )
+        .await;
+        let said = String::from_utf8_lossy(&output.stderr).to_string();
+        assert!(output.status.success(), "{said}");
+        assert!(said.contains("56 frames"), "{said}");
+        for (streamed, generated) in [
+            ("streamed.jsonl", "generated.jsonl"),
+            ("streamed.bvh", "generated.bvh"),
+        ] {
+            let streamed = std::fs::read(path(streamed)).unwrap();
+            assert!(
+                streamed == std::fs::read(path(generated)).unwrap(),
+                "{pace}: {generated} differs"
+            );
+        }
+    }
+    server.stop().await;
+}
+
+#[tokio::test]
+async fn recell_stream_reports_a_refused_session_cleanly() {
+    let server = server(&["--max-sample-rate", "44100"]).await;
+    let output = recell_stream(vec![
+        "tests/data/speech/mary.wav".into(),
+        "--url".into(),
+        server.url(),
+    ])
+    .await;
+    assert!(!output.status.success());
+    let said = String::from_utf8(output.stderr).unwrap();
+    assert!(
+        said.contains("bad_start") && said.contains("48000 Hz"),
+        "{said}"
+    );
+    server.stop().await;
+}
+
 /// Equal line lists; on failure says where they part, without printing
 /// thousands of numbers.
 fn assert_same_lines(actual: &[String], expected: &[String]) {

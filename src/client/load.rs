@@ -16,13 +16,14 @@ use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
 
-use futures_util::{SinkExt, StreamExt};
 use serde::{Deserialize, Serialize};
 use serde_json::json;
 use tokio::time::{Instant, sleep_until};
 use tokio_tungstenite::tungstenite::Message;
-use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 
+use super::connection::{
+    ConnectionError, Received, Schedule, Writer, open, receive_until_end, send, send_end,
+};
 use crate::text::WordSpan;
 
 /// Latency a live frame may add and still count as on time: 33 ms, one
@@ -203,176 +204,84 @@ fn report(plan: &LoadPlan, results: Vec<SessionResult>) -> LoadReport {
     }
 }
 
-#[derive(Deserialize)]
-struct Incoming {
-    #[serde(rename = "type")]
-    kind: String,
-    frame: Option<u64>,
-    latency_frames: Option<u64>,
-    fps: Option<f64>,
-    code: Option<String>,
-    message: Option<String>,
-}
-
-/// The audio schedule of one session.
-struct Schedule {
-    chunk_samples: usize,
-    chunks: usize,
-    total_samples: usize,
-    chunk: Duration,
-}
-
-impl Schedule {
-    fn new(plan: &LoadPlan) -> Self {
-        let chunk_samples = (plan.sample_rate as f64 * plan.chunk.as_secs_f64())
-            .round()
-            .max(1.0) as usize;
-        let total_samples = (plan.sample_rate as f64 * plan.duration.as_secs_f64()) as usize;
-        Self {
-            chunk_samples,
-            chunks: total_samples.div_ceil(chunk_samples),
-            total_samples,
-            chunk: plan.chunk,
-        }
-    }
-
-    /// The scheduled send time of the chunk that completes `samples`.
-    fn completed_at(&self, start: Instant, samples: usize) -> Option<Instant> {
-        (samples <= self.total_samples).then(|| {
-            let chunk = samples.div_ceil(self.chunk_samples).saturating_sub(1);
-            start + self.chunk * chunk as u32
-        })
-    }
-}
-
 async fn run_session(plan: &LoadPlan, progress: &Progress) -> SessionResult {
     let mut result = SessionResult::default();
-    let schedule = Schedule::new(plan);
-    let mut request = match plan.url.as_str().into_client_request() {
-        Ok(request) => request,
-        Err(error) => return failed(result, format!("bad URL {}: {error}", plan.url)),
-    };
-    if let Some(key) = &plan.api_key {
-        let value = format!("Bearer {key}")
-            .parse()
-            .expect("a key is header text");
-        request.headers_mut().insert("authorization", value);
-    }
-    // Nagle's algorithm would hold 20 ms chunks back (see the server).
-    let socket = match tokio_tungstenite::connect_async_with_config(request, None, true).await {
-        Ok((socket, _)) => socket,
-        Err(error) => {
-            result.rejected = true;
-            return failed(result, format!("connection refused: {error}"));
-        }
-    };
-    let (mut writer, mut reader) = socket.split();
     let start = json!({"type": "start", "sample_rate": plan.sample_rate, "encoding": "pcm_s16le",
                        "transcript": plan.words.is_some()});
-    if writer.send(Message::text(start.to_string())).await.is_err() {
-        return failed(result, "the server closed before `start`".into());
-    }
-    let ready = match next_message(&mut reader).await {
-        Some(message) if message.kind == "ready" => message,
-        Some(message) => {
-            result.rejected = message.code.as_deref() == Some("server_full");
-            return failed(result, describe(&message));
+    let (writer, mut reader, ready) = match open(&plan.url, plan.api_key.as_deref(), &start).await {
+        Ok(opened) => opened,
+        Err(error) => {
+            result.rejected = error.is_refusal();
+            return failed(result, error);
         }
-        None => return failed(result, "closed before `ready`".into()),
     };
     let fps = ready.fps.unwrap_or(30.0);
     let latency_frames = ready.latency_frames.unwrap_or(0);
-    result.expected_frames = (schedule.total_samples as f64 * fps / plan.sample_rate as f64) as u64;
+    let schedule = schedule(plan);
+    result.expected_frames = schedule.frames(fps);
     let started = Instant::now();
     let sender = tokio::spawn(send_audio(plan.clone(), started, writer));
-    let needed_samples = |frame: u64| {
-        ((frame + 1 + latency_frames) as f64 * plan.sample_rate as f64 / fps).ceil() as usize
-    };
     let mut seen = BTreeSet::new();
     let mut last_frame = None;
-    while let Some(message) = next_message(&mut reader).await {
-        let arrived = Instant::now();
-        match message.kind.as_str() {
-            "pose" => {
-                let frame = message.frame.unwrap_or(0);
-                result.received += 1;
-                progress.frames.fetch_add(1, Ordering::Relaxed);
-                if !seen.insert(frame) {
-                    result.duplicated += 1;
-                }
-                if last_frame.is_some_and(|last| frame <= last) {
-                    result.out_of_order += 1;
-                }
-                last_frame = Some(frame);
-                match schedule.completed_at(started, needed_samples(frame)) {
-                    Some(sent) => result.latencies.push((arrived - sent).as_secs_f64()),
-                    None => result.tail_frames += 1,
-                }
-            }
-            "end" => {
-                if let Ok(Ok(end_sent)) = sender.await {
-                    result.tail_seconds = (arrived - end_sent).as_secs_f64();
-                }
-                return result;
-            }
-            "error" => return failed(result, describe(&message)),
-            _ => {}
+    let received = receive_until_end(&mut reader, |message, arrived| {
+        let Received::Json(pose) = message else {
+            return;
+        };
+        let Some(frame) = pose.frame.filter(|_| pose.kind == "pose") else {
+            return;
+        };
+        result.received += 1;
+        progress.frames.fetch_add(1, Ordering::Relaxed);
+        if !seen.insert(frame) {
+            result.duplicated += 1;
         }
+        if last_frame.is_some_and(|last| frame <= last) {
+            result.out_of_order += 1;
+        }
+        last_frame = Some(frame);
+        match schedule.frame_computable_at(started, frame, latency_frames, fps) {
+            Some(due) => result.latencies.push((arrived - due).as_secs_f64()),
+            None => result.tail_frames += 1,
+        }
+    })
+    .await;
+    let ended = Instant::now();
+    match received {
+        Ok(_) => {
+            if let Ok(Ok(end_sent)) = sender.await {
+                result.tail_seconds = (ended - end_sent).as_secs_f64();
+            }
+            result
+        }
+        Err(error) => failed(result, error),
     }
-    failed(result, "the connection closed before `end`".into())
 }
 
-fn failed(mut result: SessionResult, error: String) -> SessionResult {
-    result.error = Some(error);
+fn schedule(plan: &LoadPlan) -> Schedule {
+    let total = (plan.sample_rate as f64 * plan.duration.as_secs_f64()) as usize;
+    Schedule::new(plan.sample_rate, total, plan.chunk)
+}
+
+fn failed(mut result: SessionResult, error: ConnectionError) -> SessionResult {
+    result.error = Some(error.to_string());
     result
-}
-
-fn describe(message: &Incoming) -> String {
-    format!(
-        "{} {}: {}",
-        message.kind,
-        message.code.as_deref().unwrap_or("?"),
-        message.message.as_deref().unwrap_or("")
-    )
-}
-
-type Reader = futures_util::stream::SplitStream<
-    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>,
->;
-type Writer = futures_util::stream::SplitSink<
-    tokio_tungstenite::WebSocketStream<tokio_tungstenite::MaybeTlsStream<tokio::net::TcpStream>>,
-    Message,
->;
-
-/// The next JSON message; `None` once the connection is closed.
-async fn next_message(reader: &mut Reader) -> Option<Incoming> {
-    while let Some(message) = reader.next().await {
-        match message {
-            Ok(Message::Text(text)) => {
-                if let Ok(incoming) = serde_json::from_str(&text) {
-                    return Some(incoming);
-                }
-            }
-            Ok(Message::Close(_)) | Err(_) => return None,
-            Ok(_) => {}
-        }
-    }
-    None
 }
 
 /// Sends the audio on schedule, the words of each loop as it begins, then
 /// `end`; returns when `end` went out.
-async fn send_audio(plan: LoadPlan, started: Instant, mut writer: Writer) -> Result<Instant, ()> {
-    let schedule = Schedule::new(&plan);
+async fn send_audio(
+    plan: LoadPlan,
+    started: Instant,
+    mut writer: Writer,
+) -> Result<Instant, ConnectionError> {
+    let schedule = schedule(&plan);
     let clip = plan.samples.len();
     let clip_seconds = clip as f64 / plan.sample_rate as f64;
-    let mut bytes = Vec::with_capacity(2 * schedule.chunk_samples);
-    for index in 0..schedule.chunks {
-        sleep_until(started + schedule.chunk * index as u32).await;
-        let first = index * schedule.chunk_samples;
-        let last = (first + schedule.chunk_samples).min(schedule.total_samples);
+    for index in 0..schedule.chunks() {
+        sleep_until(schedule.due(started, index)).await;
+        let samples = schedule.range(index);
         if let Some(words) = &plan.words
-            && let Some(pass) = (first..last).find(|s| s % clip == 0).map(|s| s / clip)
+            && let Some(pass) = samples.clone().find(|s| s % clip == 0).map(|s| s / clip)
         {
             let shift = pass as f64 * clip_seconds;
             let words: Vec<_> = words
@@ -380,19 +289,14 @@ async fn send_audio(plan: LoadPlan, started: Instant, mut writer: Writer) -> Res
                 .map(|w| json!({"word": w.word, "start": w.start + shift, "end": w.end + shift}))
                 .collect();
             let message = json!({"type": "words", "words": words}).to_string();
-            writer.send(Message::text(message)).await.map_err(|_| ())?;
+            send(&mut writer, Message::text(message)).await?;
         }
-        bytes.clear();
-        bytes.extend((first..last).flat_map(|s| plan.samples[s % clip].to_le_bytes()));
-        writer
-            .send(Message::binary(bytes.clone()))
-            .await
-            .map_err(|_| ())?;
+        let bytes: Vec<u8> = samples
+            .flat_map(|s| plan.samples[s % clip].to_le_bytes())
+            .collect();
+        send(&mut writer, Message::binary(bytes)).await?;
     }
-    writer
-        .send(Message::text(r#"{"type":"end"}"#))
-        .await
-        .map_err(|_| ())?;
+    send_end(&mut writer).await?;
     Ok(Instant::now())
 }
 

@@ -1,5 +1,8 @@
-//! Clients of the server. [`load`] is the load generator behind `recell
-//! load`: many concurrent real-time sessions and what the server adds to
-//! their latency.
+//! Clients of the server: [`stream`] sends one recording and saves the
+//! poses (`recell stream`), [`load`] runs many real-time sessions and
+//! measures what the server adds to their latency (`recell load`);
+//! [`connection`] is what both share.
 
+pub mod connection;
 pub mod load;
+pub mod stream;
