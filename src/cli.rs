@@ -538,9 +538,13 @@ async fn report_progress(progress: Arc<LoadProgress>, sessions: usize) {
         ticks.tick().await;
         let frames = progress.frames.load(Ordering::Relaxed);
         let done = progress.sessions_done.load(Ordering::Relaxed);
+        let live = progress.live_frames.load(Ordering::Relaxed);
+        let late = progress.late_frames.load(Ordering::Relaxed);
+        let max = progress.max_latency_micros.load(Ordering::Relaxed) as f64 / 1000.0;
         let seconds = started.elapsed().as_secs_f64();
         eprintln!(
-            "{seconds:5.0} s: {frames} poses received ({:.0}/s), {done} of {sessions} sessions done",
+            "{seconds:5.0} s: {frames} poses ({:.0}/s), {late} of {live} live frames later than 33 ms, \
+             max added latency {max:.1} ms; {done} of {sessions} sessions done",
             frames as f64 / seconds
         );
     }

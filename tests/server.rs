@@ -687,7 +687,13 @@ async fn the_load_generator_accounts_for_every_frame_of_every_session() {
         words: None,
         chunk: Duration::from_millis(20),
     };
-    let report = recell::client::load::run(&plan, Default::default()).await;
+    let progress = Arc::new(recell::client::load::Progress::default());
+    let report = recell::client::load::run(&plan, progress.clone()).await;
+    let counted =
+        |counter: &std::sync::atomic::AtomicU64| counter.load(std::sync::atomic::Ordering::Relaxed);
+    assert_eq!(counted(&progress.frames), report.frames_received);
+    assert_eq!(counted(&progress.live_frames), report.live_frames);
+    assert_eq!(counted(&progress.late_frames), report.late_frames);
     assert!(report.errors.is_empty(), "{:?}", report.errors);
     assert_eq!(report.completed, 4);
     // 2 s at 30 fps, each frame once; all but the tail timed.

@@ -131,6 +131,22 @@ impl LoadReport {
 pub struct Progress {
     pub frames: AtomicU64,
     pub sessions_done: AtomicU64,
+    /// Live frames timed so far, those later than 33 ms, and the largest
+    /// added latency seen, in microseconds.
+    pub live_frames: AtomicU64,
+    pub late_frames: AtomicU64,
+    pub max_latency_micros: AtomicU64,
+}
+
+impl Progress {
+    fn record_latency(&self, seconds: f64) {
+        self.live_frames.fetch_add(1, Ordering::Relaxed);
+        if seconds > ON_TIME_SECONDS {
+            self.late_frames.fetch_add(1, Ordering::Relaxed);
+        }
+        let micros = (seconds.max(0.0) * 1e6) as u64;
+        self.max_latency_micros.fetch_max(micros, Ordering::Relaxed);
+    }
 }
 
 /// Runs every session of `plan` to its end.
@@ -240,7 +256,11 @@ async fn run_session(plan: &LoadPlan, progress: &Progress) -> SessionResult {
         }
         last_frame = Some(frame);
         match schedule.frame_computable_at(started, frame, latency_frames, fps) {
-            Some(due) => result.latencies.push((arrived - due).as_secs_f64()),
+            Some(due) => {
+                let latency = (arrived - due).as_secs_f64();
+                progress.record_latency(latency);
+                result.latencies.push(latency);
+            }
             None => result.tail_frames += 1,
         }
     })
