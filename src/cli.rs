@@ -403,7 +403,7 @@ fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
         );
         return Ok(());
     }
-    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    let runtime = async_runtime()?;
     runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind(config.addr)
             .await
@@ -419,7 +419,7 @@ fn stream_recording(
     bvh: Option<&Path>,
     jsonl: Option<&Path>,
 ) -> anyhow::Result<()> {
-    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    let runtime = async_runtime()?;
     let mut last_report = std::time::Instant::now();
     let streamed = runtime.block_on(crate::client::stream::stream(plan, |status| {
         if last_report.elapsed() >= std::time::Duration::from_secs(1) {
@@ -446,10 +446,7 @@ fn stream_recording(
     }
     let mut latencies = streamed.latencies.clone();
     latencies.sort_by(f64::total_cmp);
-    let at = |q: f64| {
-        latencies
-            .get(((q * latencies.len() as f64) as usize).min(latencies.len().saturating_sub(1)))
-    };
+    let at = |q: f64| crate::client::quantile(&latencies, q);
     let latency = match (at(0.5), at(0.99), latencies.last()) {
         (Some(p50), Some(p99), Some(max)) => format!(
             "; added latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
@@ -500,7 +497,7 @@ fn load_plan(
 }
 
 fn load(plan: LoadPlan, ramp: bool, json: Option<&Path>) -> anyhow::Result<()> {
-    let runtime = tokio::runtime::Runtime::new().context("starting the async runtime")?;
+    let runtime = async_runtime()?;
     let output = runtime.block_on(async {
         if ramp {
             let (largest, runs) = crate::client::load::ramp(&plan, 1, |report| {
@@ -548,6 +545,11 @@ async fn report_progress(progress: Arc<LoadProgress>, sessions: usize) {
             frames as f64 / seconds
         );
     }
+}
+
+/// The runtime of the networked commands (serve, stream, load).
+fn async_runtime() -> anyhow::Result<tokio::runtime::Runtime> {
+    tokio::runtime::Runtime::new().context("starting the async runtime")
 }
 
 /// Completes on SIGINT (Ctrl-C) or SIGTERM.

@@ -17,6 +17,7 @@ pub mod dataset;
 pub mod engine;
 pub mod error;
 pub mod features;
+pub mod install;
 pub mod model;
 pub mod motion;
 pub mod server;

@@ -75,15 +75,15 @@ pub fn read_wav(path: &Path) -> Result<Pcm, FileError> {
     }
     Ok(Pcm {
         sample_rate: spec.sample_rate,
-        samples: mix_to_mono(&interleaved, spec.channels as usize),
+        samples: mix_to_mono(interleaved, spec.channels as usize),
     })
 }
 
 /// Averages interleaved frames of `channels` samples into one sample each;
-/// a trailing partial frame is dropped.
-pub fn mix_to_mono(interleaved: &[f32], channels: usize) -> Vec<f32> {
+/// a trailing partial frame is dropped. Mono passes through as it is.
+pub fn mix_to_mono(interleaved: Vec<f32>, channels: usize) -> Vec<f32> {
     if channels <= 1 {
-        return interleaved.to_vec();
+        return interleaved;
     }
     let scale = 1.0 / channels as f32;
     interleaved

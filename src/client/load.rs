@@ -182,13 +182,7 @@ fn report(plan: &LoadPlan, results: Vec<SessionResult>) -> LoadReport {
         .flat_map(|r| r.latencies.iter().copied())
         .collect();
     latencies.sort_by(f64::total_cmp);
-    let quantile = |q: f64| {
-        if latencies.is_empty() {
-            return 0.0;
-        }
-        let rank = ((q * latencies.len() as f64).ceil() as usize).clamp(1, latencies.len());
-        latencies[rank - 1] * 1000.0
-    };
+    let quantile = |q: f64| super::quantile(&latencies, q).map_or(0.0, |l| l * 1000.0);
     let sum = |f: fn(&SessionResult) -> u64| results.iter().map(f).sum::<u64>();
     let expected = sum(|r| r.expected_frames);
     let distinct = sum(|r| r.received - r.duplicated);

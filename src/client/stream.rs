@@ -157,27 +157,11 @@ fn pose_from_binary(
     fps: f64,
     rotation: RotationFormat,
 ) -> Result<Pose, ConnectionError> {
-    let word = |at: usize| {
-        bytes
-            .get(at..at + 4)
-            .map(|b| [b[0], b[1], b[2], b[3]])
-            .ok_or_else(|| {
-                ConnectionError::Protocol(format!("a pose frame of {} bytes", bytes.len()))
-            })
-    };
-    if u32::from_le_bytes(word(0)?) != crate::server::protocol::BINARY_POSE_KIND {
-        return Err(ConnectionError::Protocol(
-            "a binary message that is not a pose".into(),
-        ));
-    }
-    let frame = u32::from_le_bytes(word(4)?) as u64;
-    let features: Vec<f32> = bytes[12..]
-        .chunks_exact(4)
-        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
-        .collect();
-    if features.len() < 3 || !features.len().is_multiple_of(3) {
+    let (frame, features) =
+        crate::server::protocol::pose_from_binary(bytes).map_err(ConnectionError::Protocol)?;
+    if !features.len().is_multiple_of(3) {
         return Err(ConnectionError::Protocol(format!(
-            "a pose frame of {} values",
+            "a pose frame of {} values: not rotation vectors",
             features.len()
         )));
     }

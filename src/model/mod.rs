@@ -24,11 +24,7 @@ pub const DEFAULT_BATCH_SIZES: [usize; 8] = [1, 2, 4, 8, 16, 32, 64, 128];
 /// the binary (an installed recell), then in the source tree it was built
 /// from.
 pub fn default_bundle_candidates() -> Vec<PathBuf> {
-    let beside_binary = std::env::current_exe()
-        .ok()
-        .and_then(|exe| exe.parent().map(|dir| dir.join("models/default")));
-    let source_tree = Path::new(env!("CARGO_MANIFEST_DIR")).join("models/default");
-    beside_binary.into_iter().chain([source_tree]).collect()
+    crate::install::candidates("models/default")
 }
 
 /// The first default bundle folder that holds a bundle.json.

@@ -3,11 +3,10 @@
 //! request gets a plain HTTP error before any WebSocket upgrade, with the
 //! same JSON `error` body the protocol uses.
 
+use super::config::ServerConfig;
+use super::protocol::error_json;
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
-use serde_json::json;
-
-use super::config::ServerConfig;
 
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub enum Refusal {
@@ -51,8 +50,8 @@ impl Refusal {
 
 impl IntoResponse for Refusal {
     fn into_response(self) -> Response {
-        let body = json!({"type": "error", "code": self.reason(), "message": self.message()});
-        let mut response = (self.status(), body.to_string()).into_response();
+        let body = error_json(self.reason(), &self.message());
+        let mut response = (self.status(), body).into_response();
         if matches!(self, Self::MissingKey | Self::BadKey) {
             let challenge = header::HeaderValue::from_static("Bearer");
             response

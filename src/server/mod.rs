@@ -250,12 +250,14 @@ fn web_dir(configured: Option<&Path>) -> PathBuf {
     if let Some(dir) = configured {
         return dir.to_path_buf();
     }
-    let beside_binary = std::env::current_exe()
-        .ok()
-        .and_then(|exe| exe.parent().map(|dir| dir.join("web")));
-    beside_binary
-        .filter(|dir| dir.is_dir())
-        .unwrap_or_else(|| Path::new(env!("CARGO_MANIFEST_DIR")).join("web"))
+    let mut candidates = crate::install::candidates("web");
+    let source_tree = candidates
+        .pop()
+        .expect("the source tree is always a candidate");
+    candidates
+        .into_iter()
+        .find(|dir| dir.is_dir())
+        .unwrap_or(source_tree)
 }
 
 fn instance_id() -> String {

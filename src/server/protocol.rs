@@ -107,8 +107,13 @@ impl Fault {
     }
 
     pub fn to_json(&self) -> String {
-        json!({"type": "error", "code": self.code.name(), "message": self.message}).to_string()
+        error_json(self.code.name(), &self.message)
     }
+}
+
+/// The `error` message, also the body of a refused upgrade.
+pub fn error_json(code: &str, message: &str) -> String {
+    json!({"type": "error", "code": code, "message": message}).to_string()
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Deserialize, Serialize)]
@@ -291,7 +296,7 @@ impl PcmDecoder {
                 .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]))
                 .collect(),
         };
-        Ok(mix_to_mono(&interleaved, self.channels))
+        Ok(mix_to_mono(interleaved, self.channels))
     }
 }
 
@@ -361,6 +366,23 @@ pub fn pose_binary(pose: &Pose) -> Vec<u8> {
     bytes
 }
 
+/// Reads a binary pose frame back: its frame number and values (root
+/// position, then `width` values per joint).
+pub fn pose_from_binary(bytes: &[u8]) -> Result<(u64, Vec<f32>), String> {
+    if bytes.len() < 24 || !bytes.len().is_multiple_of(4) {
+        return Err(format!("a binary pose frame of {} bytes", bytes.len()));
+    }
+    let word = |at: usize| [bytes[at], bytes[at + 1], bytes[at + 2], bytes[at + 3]];
+    if u32::from_le_bytes(word(0)) != BINARY_POSE_KIND {
+        return Err("a binary message that is not a pose".into());
+    }
+    let frame = u32::from_le_bytes(word(4)) as u64;
+    let values = bytes[12..]
+        .chunks_exact(4)
+        .map(|b| f32::from_le_bytes([b[0], b[1], b[2], b[3]]));
+    Ok((frame, values.collect()))
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -418,6 +440,20 @@ mod tests {
         );
         let floats = PcmDecoder::new(Encoding::PcmF32le, 1);
         assert_eq!(floats.decode(&0.25f32.to_le_bytes()).unwrap(), vec![0.25]);
+    }
+
+    #[test]
+    fn binary_poses_read_back() {
+        let pose = Pose::from_features(
+            7,
+            30.0,
+            vec![1.0, 2.0, 3.0, 0.1, 0.2, 0.3],
+            RotationFormat::Rotvec,
+        );
+        let (frame, values) = pose_from_binary(&pose_binary(&pose)).unwrap();
+        assert_eq!(frame, 7);
+        assert_eq!(values, pose.features);
+        assert!(pose_from_binary(&[0; 10]).is_err());
     }
 
     #[test]
