@@ -11,7 +11,7 @@ use clap::{Parser, Subcommand};
 use crate::array::Matrix;
 use crate::audio::{MfccConfig, read_wav};
 use crate::client::load::{LoadPlan, Progress as LoadProgress};
-use crate::client::stream::StreamPlan;
+use crate::client::stream::{Audio, StreamPlan};
 use crate::dataset::{self, Progress};
 use crate::error::{FileError, create_file};
 use crate::features::SpeechFeatures;
@@ -32,6 +32,33 @@ use crate::text::{Vocabulary, WordSpan, read_transcript};
 pub struct Cli {
     #[command(subcommand)]
     pub command: Command,
+}
+
+/// The microphone flags of `recell stream` (they need a recell built with
+/// the cargo feature `mic`).
+#[derive(Debug, Clone, clap::Args)]
+pub struct MicArgs {
+    /// Stream the microphone instead of a file.
+    #[arg(long, conflicts_with = "audio")]
+    mic: bool,
+    /// The input device: an id as --list-devices prints it (host:device),
+    /// or a device's id or name. Default: the default input device.
+    #[arg(long, requires = "mic", env = "RECELL_MIC_DEVICE")]
+    device: Option<String>,
+    /// List the input devices and exit.
+    #[arg(long)]
+    list_devices: bool,
+    /// Stop after this many seconds of captured audio (default: at Ctrl-C).
+    #[arg(long, requires = "mic")]
+    duration: Option<f64>,
+    /// Also write the audio sent (mono, 32-bit float WAV at --send-rate).
+    #[arg(long, requires = "mic")]
+    record: Option<PathBuf>,
+    /// Rate the captured audio is resampled to before it is sent, Hz. The
+    /// default is the default model's feature rate, so the server need not
+    /// resample.
+    #[arg(long, default_value_t = 24_000, requires = "mic")]
+    send_rate: u32,
 }
 
 #[derive(Debug, Subcommand)]
@@ -135,14 +162,17 @@ pub enum Command {
         #[arg(long)]
         check: bool,
     },
-    /// Stream a recording to a server and save the poses it sends back: at
-    /// real-time pace in 20 ms chunks (as a live source would) or as fast as
-    /// the server takes it. Shows progress and the added latency as it goes.
+    /// Stream a recording or the microphone to a server and save the poses it
+    /// sends back. A recording goes at real-time pace in 20 ms chunks (as a
+    /// live source would) or as fast as the server takes it; the microphone
+    /// (--mic) goes as it is captured, until --duration or Ctrl-C. Shows
+    /// progress and the added latency as it goes.
     Stream {
         /// The recording: a WAV file (any rate, any channel count).
-        audio: PathBuf,
+        #[arg(required_unless_present_any = ["mic", "list_devices"])]
+        audio: Option<PathBuf>,
         /// Its words (.tsv or .TextGrid), sent before the audio.
-        #[arg(long)]
+        #[arg(long, conflicts_with = "mic")]
         words: Option<PathBuf>,
         /// The server's stream URL.
         #[arg(
@@ -152,7 +182,7 @@ pub enum Command {
         )]
         url: String,
         /// realtime: 20 ms of audio every 20 ms; asap: as fast as the server reads.
-        #[arg(long, value_enum, default_value = "realtime")]
+        #[arg(long, value_enum, default_value = "realtime", conflicts_with = "mic")]
         pace: crate::client::stream::Pace,
         /// Write the poses as BVH on the server's skeleton.
         #[arg(long)]
@@ -166,6 +196,8 @@ pub enum Command {
         /// API key, sent as `Authorization: Bearer KEY`.
         #[arg(long, env = "RECELL_API_KEY", hide_env_values = true)]
         api_key: Option<String>,
+        #[command(flatten)]
+        mic: MicArgs,
     },
     /// Load-test a server: concurrent sessions stream a WAV at real-time pace
     /// in 20 ms chunks; reports the latency the server adds per frame
@@ -270,18 +302,30 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             jsonl,
             rotation,
             api_key,
+            mic,
         } => {
-            let pcm = read_wav(&audio)?;
-            let plan = StreamPlan {
+            let outputs = StreamOutputs { bvh, jsonl };
+            if mic.list_devices {
+                return list_input_devices();
+            }
+            let mut plan = StreamPlan {
                 url,
                 api_key,
-                samples: pcm.samples,
-                sample_rate: pcm.sample_rate,
+                sample_rate: mic.send_rate,
                 words: words.as_deref().map(read_transcript).transpose()?,
-                pace,
                 rotation,
             };
-            stream_recording(&plan, bvh.as_deref(), jsonl.as_deref())
+            if mic.mic {
+                return stream_microphone(plan, &mic, &outputs);
+            }
+            let audio = audio.expect("clap requires AUDIO without --mic");
+            let pcm = read_wav(&audio)?;
+            plan.sample_rate = pcm.sample_rate;
+            let audio = Audio::Recording {
+                samples: pcm.samples,
+                pace,
+            };
+            stream_and_save(&async_runtime()?, &plan, audio, &outputs)
         }
         Command::Load {
             url,
@@ -414,14 +458,22 @@ fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
     })
 }
 
-fn stream_recording(
+/// Where `recell stream` writes the poses.
+struct StreamOutputs {
+    bvh: Option<PathBuf>,
+    jsonl: Option<PathBuf>,
+}
+
+/// Streams, with a status line every second, writes the outputs and prints
+/// a summary.
+fn stream_and_save(
+    runtime: &tokio::runtime::Runtime,
     plan: &StreamPlan,
-    bvh: Option<&Path>,
-    jsonl: Option<&Path>,
+    audio: Audio,
+    outputs: &StreamOutputs,
 ) -> anyhow::Result<()> {
-    let runtime = async_runtime()?;
     let mut last_report = std::time::Instant::now();
-    let streamed = runtime.block_on(crate::client::stream::stream(plan, |status| {
+    let streamed = runtime.block_on(crate::client::stream::stream(plan, audio, |status| {
         if last_report.elapsed() >= std::time::Duration::from_secs(1) {
             last_report = std::time::Instant::now();
             let latency = status.latency.map_or(String::new(), |l| {
@@ -433,10 +485,10 @@ fn stream_recording(
     for warning in &streamed.warnings {
         eprintln!("warning ({warning})");
     }
-    if let Some(path) = jsonl {
+    if let Some(path) = &outputs.jsonl {
         write_jsonl(&streamed.poses, path)?;
     }
-    if let Some(path) = bvh {
+    if let Some(path) = &outputs.bvh {
         let frames = streamed
             .poses
             .iter()
@@ -461,6 +513,92 @@ fn stream_recording(
         streamed.audio_seconds,
         streamed.poses.len(),
         streamed.warnings.len()
+    );
+    Ok(())
+}
+
+#[cfg(not(feature = "mic"))]
+const NO_MIC: &str = "this recell was built without microphone support: \
+                      build it with `cargo build --release --features mic`";
+
+#[cfg(not(feature = "mic"))]
+fn list_input_devices() -> anyhow::Result<()> {
+    anyhow::bail!(NO_MIC)
+}
+
+#[cfg(not(feature = "mic"))]
+fn stream_microphone(_: StreamPlan, _: &MicArgs, _: &StreamOutputs) -> anyhow::Result<()> {
+    anyhow::bail!(NO_MIC)
+}
+
+#[cfg(feature = "mic")]
+fn list_input_devices() -> anyhow::Result<()> {
+    let devices = crate::client::mic::input_devices()?;
+    if devices.is_empty() {
+        println!("no input devices");
+    }
+    for device in devices {
+        let default = if device.is_default { " (default)" } else { "" };
+        println!(
+            "{}{default}\n    {}; {}",
+            device.id, device.name, device.config
+        );
+    }
+    Ok(())
+}
+
+/// `recell stream --mic`: captures until --duration or Ctrl-C, then lets
+/// the server finish the poses of what was sent.
+#[cfg(feature = "mic")]
+fn stream_microphone(
+    plan: StreamPlan,
+    args: &MicArgs,
+    outputs: &StreamOutputs,
+) -> anyhow::Result<()> {
+    use crate::client::mic;
+    let duration = args
+        .duration
+        .map(|seconds| {
+            anyhow::ensure!(
+                seconds.is_finite() && seconds > 0.0,
+                "--duration must be a positive number of seconds, not {seconds}"
+            );
+            Ok(std::time::Duration::from_secs_f64(seconds))
+        })
+        .transpose()?;
+    let options = mic::MicOptions {
+        device: args.device.clone(),
+        send_rate: args.send_rate,
+        duration,
+        record: args.record.clone(),
+    };
+    let runtime = async_runtime()?;
+    let (capture, chunks) = mic::start(options)?;
+    let opened = &capture.opened;
+    eprintln!(
+        "capturing from {} ({} ch, {} Hz, {}), sending mono at {} Hz; Ctrl-C ends the stream",
+        opened.device, opened.channels, opened.sample_rate, opened.sample_format, args.send_rate
+    );
+    let stopper = capture.stopper();
+    runtime.spawn(async move {
+        if tokio::signal::ctrl_c().await.is_ok() {
+            eprintln!("stopping: waiting for the poses of the audio sent (Ctrl-C again quits)");
+            stopper.stop();
+            if tokio::signal::ctrl_c().await.is_ok() {
+                std::process::exit(130);
+            }
+        }
+    });
+    let streamed = stream_and_save(&runtime, &plan, Audio::Live(chunks), outputs);
+    // A failed session dropped the chunk receiver, which stops the capture.
+    let captured = capture.finish();
+    streamed?;
+    let captured = captured?;
+    eprintln!("captured {:.2} s from the microphone", captured.seconds);
+    anyhow::ensure!(
+        captured.dropped_frames == 0,
+        "{} captured frames were lost: the capture fell more than 2 s behind",
+        captured.dropped_frames
     );
     Ok(())
 }

@@ -13,7 +13,9 @@ use std::time::Duration;
 use serde_json::{Value, json};
 use tokio::time::Instant;
 
-use client::{Client, Closed, TestServer, example, http_get, silence_s16, wav_bytes};
+use client::{
+    Client, Closed, TestServer, example, generated_lines, http_get, silence_s16, wav_bytes,
+};
 use recell::client::load::LoadPlan;
 use recell::model::Model;
 use recell::server::ServerConfig;
@@ -38,26 +40,6 @@ async fn server(flags: &[&str]) -> TestServer {
 /// A start for 16-bit mono audio at 48 kHz without a transcript.
 fn no_transcript() -> Value {
     json!({"type": "start", "sample_rate": 48000, "encoding": "pcm_s16le"})
-}
-
-/// The JSON lines `recell generate --format jsonl` writes.
-fn generated_lines(wav: &str, words: Option<&str>, rotation: &str) -> Vec<String> {
-    let out = tempfile::tempdir().unwrap();
-    let path = out.path().join("poses.jsonl");
-    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_recell"));
-    command
-        .args(["generate", wav, "--rotation", rotation, "-o"])
-        .arg(&path);
-    if let Some(words) = words {
-        command.args(["--words", words]);
-    }
-    let status = command.status().unwrap();
-    assert!(status.success());
-    std::fs::read_to_string(&path)
-        .unwrap()
-        .lines()
-        .map(str::to_string)
-        .collect()
 }
 
 fn words_message(path: &str) -> Vec<Value> {

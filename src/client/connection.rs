@@ -193,8 +193,7 @@ impl Schedule {
         latency_frames: u64,
         fps: f64,
     ) -> Option<Instant> {
-        let samples = ((frame + 1 + latency_frames) as f64 * self.sample_rate as f64 / fps).ceil();
-        let samples = samples as usize;
+        let samples = samples_to_compute(frame, latency_frames, self.sample_rate, fps) as usize;
         (samples <= self.total_samples).then(|| {
             self.due(
                 start,
@@ -207,6 +206,12 @@ impl Schedule {
     pub fn frames(&self, fps: f64) -> u64 {
         (self.total_samples as f64 * fps / self.sample_rate as f64) as u64
     }
+}
+
+/// Samples the stream must have for the pose of `frame` to be computable:
+/// the audio up to the end of frame `frame + latency_frames`.
+pub fn samples_to_compute(frame: u64, latency_frames: u64, sample_rate: u32, fps: f64) -> u64 {
+    ((frame + 1 + latency_frames) as f64 * sample_rate as f64 / fps).ceil() as u64
 }
 
 /// Sends `end`.

@@ -1,21 +1,24 @@
 //! `recell stream`: one recording streamed to a server, at real-time pace
 //! (20 ms chunks on a fixed schedule) or as fast as the server takes it,
-//! with its words sent first; the poses that come back, as BVH and/or JSON
-//! lines.
+//! with its words sent first, or live audio (the microphone) sent as it
+//! comes; the poses that come back, as BVH and/or JSON lines.
 //!
 //! The client asks for binary rotation-vector poses: those are the model's
 //! own numbers as f32, so the JSON lines (in any rotation format) and the
 //! BVH made from them here are exactly what `recell generate` writes for the
 //! same input.
 
+use std::collections::VecDeque;
 use std::time::Duration;
 
 use serde_json::json;
+use tokio::sync::mpsc;
 use tokio::time::{Instant, sleep_until};
 use tokio_tungstenite::tungstenite::Message;
 
 use super::connection::{
-    ConnectionError, Received, Schedule, Writer, open, receive_until_end, send, send_end,
+    ConnectionError, Received, Schedule, Writer, open, receive_until_end, samples_to_compute, send,
+    send_end,
 };
 use crate::motion::Skeleton;
 use crate::stream::{Pose, RotationFormat};
@@ -34,13 +37,20 @@ pub enum Pace {
 pub struct StreamPlan {
     pub url: String,
     pub api_key: Option<String>,
-    /// Mono samples.
-    pub samples: Vec<f32>,
     pub sample_rate: u32,
     pub words: Option<Vec<WordSpan>>,
-    pub pace: Pace,
     /// Rotation format of the poses returned.
     pub rotation: RotationFormat,
+}
+
+/// Where the audio comes from (mono samples at the plan's rate).
+#[derive(Debug)]
+pub enum Audio {
+    /// A whole recording, sent at `pace`.
+    Recording { samples: Vec<f32>, pace: Pace },
+    /// Live audio, each chunk sent as it comes; the stream ends when the
+    /// sending side closes.
+    Live(mpsc::Receiver<Vec<f32>>),
 }
 
 /// What a finished stream gave.
@@ -51,7 +61,8 @@ pub struct Streamed {
     pub fps: f64,
     pub warnings: Vec<String>,
     pub audio_seconds: f64,
-    /// Added latency of each live frame (real-time pace only), seconds.
+    /// Added latency of each live frame (real-time pace and live audio),
+    /// seconds.
     pub latencies: Vec<f64>,
 }
 
@@ -65,10 +76,11 @@ pub struct Status {
 
 const CHUNK: Duration = Duration::from_millis(20);
 
-/// Streams the recording and collects its poses; `on_status` is told of
-/// every pose.
+/// Streams the audio and collects its poses; `on_status` is told of every
+/// pose.
 pub async fn stream(
     plan: &StreamPlan,
+    audio: Audio,
     mut on_status: impl FnMut(Status),
 ) -> Result<Streamed, ConnectionError> {
     let start = json!({"type": "start", "sample_rate": plan.sample_rate, "encoding": "pcm_f32le",
@@ -86,9 +98,27 @@ pub async fn stream(
         let message = json!({"type": "words", "words": words}).to_string();
         send(&mut writer, Message::text(message)).await?;
     }
-    let schedule = Schedule::new(plan.sample_rate, plan.samples.len(), CHUNK);
-    let started = Instant::now();
-    let sender = tokio::spawn(send_audio(plan.clone(), schedule, started, writer));
+    let (mut clock, sender) = match audio {
+        Audio::Recording { samples, pace } => {
+            let schedule = Schedule::new(plan.sample_rate, samples.len(), CHUNK);
+            let started = Instant::now();
+            let clock = match pace {
+                Pace::Realtime => SendClock::Schedule { schedule, started },
+                Pace::Asap => SendClock::Untimed,
+            };
+            let sender = send_recording(samples, pace, schedule, started, writer);
+            (clock, tokio::spawn(sender))
+        }
+        Audio::Live(chunks) => {
+            let (marks_out, marks) = mpsc::unbounded_channel();
+            let clock = SendClock::Sent {
+                marks,
+                pending: VecDeque::new(),
+                sample_rate: plan.sample_rate,
+            };
+            (clock, tokio::spawn(send_live(chunks, marks_out, writer)))
+        }
+    };
     let mut streamed = Streamed {
         poses: Vec::new(),
         skeleton,
@@ -101,10 +131,9 @@ pub async fn stream(
     let end = receive_until_end(&mut reader, |message, arrived| match message {
         Received::Binary(bytes) => match pose_from_binary(&bytes, fps, plan.rotation) {
             Ok(pose) => {
-                let due = (plan.pace == Pace::Realtime)
-                    .then(|| schedule.frame_computable_at(started, pose.frame, latency_frames, fps))
-                    .flatten();
-                let latency = due.map(|due| arrived - due);
+                let latency = clock
+                    .computable_at(pose.frame, latency_frames, fps)
+                    .map(|due| arrived - due);
                 streamed.latencies.extend(latency.map(|l| l.as_secs_f64()));
                 streamed.poses.push(pose);
                 on_status(Status {
@@ -121,7 +150,12 @@ pub async fn stream(
         )),
         Received::Json(_) => {}
     })
-    .await?;
+    .await;
+    // A session the server ended early leaves the sender waiting for audio.
+    if end.is_err() {
+        sender.abort();
+    }
+    let end = end?;
     if let Some(problem) = problem {
         return Err(problem);
     }
@@ -130,24 +164,89 @@ pub async fn stream(
     Ok(streamed)
 }
 
-/// Sends the audio (realtime: chunk k at k x 20 ms), then `end`.
-async fn send_audio(
-    plan: StreamPlan,
+/// When the audio that made a frame computable went out.
+enum SendClock {
+    /// A recording at real-time pace: its fixed schedule.
+    Schedule {
+        schedule: Schedule,
+        started: Instant,
+    },
+    /// Live audio: (samples sent so far, when) for every chunk, as sent.
+    Sent {
+        marks: mpsc::UnboundedReceiver<(u64, Instant)>,
+        pending: VecDeque<(u64, Instant)>,
+        sample_rate: u32,
+    },
+    /// As fast as the server reads: no latency to speak of.
+    Untimed,
+}
+
+impl SendClock {
+    /// `None` for the tail, which only the end of the stream made computable.
+    fn computable_at(&mut self, frame: u64, latency_frames: u64, fps: f64) -> Option<Instant> {
+        match self {
+            Self::Schedule { schedule, started } => {
+                schedule.frame_computable_at(*started, frame, latency_frames, fps)
+            }
+            Self::Sent {
+                marks,
+                pending,
+                sample_rate,
+            } => {
+                while let Ok(mark) = marks.try_recv() {
+                    pending.push_back(mark);
+                }
+                let needed = samples_to_compute(frame, latency_frames, *sample_rate, fps);
+                // Poses come in frame order: chunks before the one that
+                // completed this frame are done with.
+                while pending.front().is_some_and(|&(sent, _)| sent < needed) {
+                    pending.pop_front();
+                }
+                pending.front().map(|&(_, at)| at)
+            }
+            Self::Untimed => None,
+        }
+    }
+}
+
+/// Sends the recording (realtime: chunk k at k x 20 ms), then `end`.
+async fn send_recording(
+    samples: Vec<f32>,
+    pace: Pace,
     schedule: Schedule,
     started: Instant,
     mut writer: Writer,
 ) -> Result<(), ConnectionError> {
     for index in 0..schedule.chunks() {
-        if plan.pace == Pace::Realtime {
+        if pace == Pace::Realtime {
             sleep_until(schedule.due(started, index)).await;
         }
-        let bytes: Vec<u8> = plan.samples[schedule.range(index)]
-            .iter()
-            .flat_map(|s| s.to_le_bytes())
-            .collect();
-        send(&mut writer, Message::binary(bytes)).await?;
+        send_samples(&mut writer, &samples[schedule.range(index)]).await?;
     }
     send_end(&mut writer).await
+}
+
+/// Sends each live chunk as it comes, noting when, then `end` once the
+/// source closes.
+async fn send_live(
+    mut chunks: mpsc::Receiver<Vec<f32>>,
+    marks: mpsc::UnboundedSender<(u64, Instant)>,
+    mut writer: Writer,
+) -> Result<(), ConnectionError> {
+    let mut sent = 0;
+    while let Some(chunk) = chunks.recv().await {
+        sent += chunk.len() as u64;
+        // Noted before the send, so the mark is there before any pose it
+        // makes computable can come back.
+        let _ = marks.send((sent, Instant::now()));
+        send_samples(&mut writer, &chunk).await?;
+    }
+    send_end(&mut writer).await
+}
+
+async fn send_samples(writer: &mut Writer, samples: &[f32]) -> Result<(), ConnectionError> {
+    let bytes: Vec<u8> = samples.iter().flat_map(|s| s.to_le_bytes()).collect();
+    send(writer, Message::binary(bytes)).await
 }
 
 /// A binary pose frame (proto/PROTOCOL.md) of rotation vectors, as a pose

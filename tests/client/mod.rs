@@ -334,3 +334,23 @@ pub fn wav_bytes(path: &str) -> Vec<u8> {
 pub fn silence_s16(rate: u32, seconds: f64) -> Vec<u8> {
     vec![0; 2 * (rate as f64 * seconds).round() as usize]
 }
+
+/// The JSON lines `recell generate --format jsonl` writes.
+pub fn generated_lines(wav: &str, words: Option<&str>, rotation: &str) -> Vec<String> {
+    let out = tempfile::tempdir().unwrap();
+    let path = out.path().join("poses.jsonl");
+    let mut command = std::process::Command::new(env!("CARGO_BIN_EXE_recell"));
+    command
+        .args(["generate", wav, "--rotation", rotation, "-o"])
+        .arg(&path);
+    if let Some(words) = words {
+        command.args(["--words", words]);
+    }
+    let status = command.status().unwrap();
+    assert!(status.success());
+    std::fs::read_to_string(&path)
+        .unwrap()
+        .lines()
+        .map(str::to_string)
+        .collect()
+}

@@ -1,0 +1,546 @@
+//! The microphone of `recell stream --mic` (cargo feature `mic`, so that the
+//! server build needs no sound libraries). cpal opens the input device; its
+//! audio callback only mixes each frame to mono and pushes it into a
+//! lock-free ring (rtrb): no lock, allocation or blocking call there. A
+//! capture thread, which owns the cpal stream, drains the ring, resamples to
+//! the rate sent with rubato (the same streaming resampler the server uses),
+//! cuts 20 ms chunks and hands them to the async side; it can also record
+//! exactly what it sends as a WAV file.
+
+use std::path::PathBuf;
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
+use std::thread::JoinHandle;
+use std::time::Duration;
+
+use cpal::traits::{DeviceTrait, HostTrait, StreamTrait};
+use cpal::{FromSample, Sample, SampleFormat, SizedSample};
+use rtrb::{Consumer, Producer, RingBuffer};
+use tokio::sync::mpsc;
+
+use crate::audio::{AudioError, StreamResampler};
+
+/// What to capture and how to send it.
+#[derive(Debug, Clone)]
+pub struct MicOptions {
+    /// A device id as `recell stream --list-devices` prints it
+    /// (`host:device`), or a device's id or name without the host; `None`:
+    /// the default input device.
+    pub device: Option<String>,
+    /// Rate of the audio sent to the server, Hz.
+    pub send_rate: u32,
+    /// Stop after this much captured audio; `None`: until stopped.
+    pub duration: Option<Duration>,
+    /// Write the audio sent (mono, float, at the send rate) here.
+    pub record: Option<PathBuf>,
+}
+
+#[derive(Debug, thiserror::Error)]
+pub enum MicError {
+    #[error("no input device {wanted:?}; the input devices here are: {available}")]
+    NoSuchDevice { wanted: String, available: String },
+    #[error("no default input device (is a sound server such as PulseAudio running?)")]
+    NoDefaultDevice,
+    #[error("{context}: {source}")]
+    Device {
+        context: String,
+        #[source]
+        source: cpal::Error,
+    },
+    #[error(transparent)]
+    Audio(#[from] AudioError),
+    #[error("recording to {path}: {source}")]
+    Record {
+        path: PathBuf,
+        #[source]
+        source: hound::Error,
+    },
+    #[error("the input stream failed: {0}")]
+    Stream(String),
+}
+
+fn device_error(context: impl Into<String>) -> impl FnOnce(cpal::Error) -> MicError {
+    move |source| MicError::Device {
+        context: context.into(),
+        source,
+    }
+}
+
+/// An input device, as `--list-devices` shows it.
+#[derive(Debug, Clone)]
+pub struct DeviceListing {
+    /// What `--device` takes: `host:device`.
+    pub id: String,
+    pub name: String,
+    /// Its default configuration, e.g. `1 ch, 48000 Hz, i16`.
+    pub config: String,
+    pub is_default: bool,
+}
+
+/// Every input device of every available host that can be opened.
+pub fn input_devices() -> Result<Vec<DeviceListing>, MicError> {
+    let default_id = cpal::default_host()
+        .default_input_device()
+        .and_then(|device| device.id().ok());
+    let mut listings = Vec::new();
+    for host_id in cpal::available_hosts() {
+        let Ok(host) = cpal::host_from_id(host_id) else {
+            continue;
+        };
+        let devices = host
+            .input_devices()
+            .map_err(device_error(format!("listing the devices of {host_id}")))?;
+        for device in devices {
+            let Ok(id) = device.id() else { continue };
+            // A device without a default configuration cannot be opened.
+            let Ok(config) = device.default_input_config() else {
+                continue;
+            };
+            let config = format!(
+                "{} ch, {} Hz, {}",
+                config.channels(),
+                config.sample_rate(),
+                config.sample_format()
+            );
+            listings.push(DeviceListing {
+                is_default: default_id.as_ref() == Some(&id),
+                id: id.to_string(),
+                name: device.description().map_or_else(
+                    |_| id.id().to_string(),
+                    |description| description.name().to_string(),
+                ),
+                config,
+            });
+        }
+    }
+    Ok(listings)
+}
+
+/// The device `--device` names: a full `host:device` id, else a device
+/// whose id or name (on any host) equals it.
+fn find_device(wanted: Option<&str>) -> Result<cpal::Device, MicError> {
+    let Some(wanted) = wanted else {
+        return cpal::default_host()
+            .default_input_device()
+            .ok_or(MicError::NoDefaultDevice);
+    };
+    if let Ok(id) = wanted.parse::<cpal::DeviceId>()
+        && let Some(device) = cpal::host_from_id(id.host())
+            .ok()
+            .and_then(|host| host.device_by_id(&id))
+    {
+        return Ok(device);
+    }
+    for host_id in cpal::available_hosts() {
+        let Ok(host) = cpal::host_from_id(host_id) else {
+            continue;
+        };
+        let Ok(devices) = host.input_devices() else {
+            continue;
+        };
+        for device in devices {
+            let id_matches = device.id().is_ok_and(|id| id.id() == wanted);
+            let name_matches = device.description().is_ok_and(|d| d.name() == wanted);
+            if id_matches || name_matches {
+                return Ok(device);
+            }
+        }
+    }
+    let available = input_devices()?
+        .iter()
+        .map(|d| d.id.clone())
+        .collect::<Vec<_>>()
+        .join(", ");
+    Err(MicError::NoSuchDevice {
+        wanted: wanted.to_string(),
+        available: if available.is_empty() {
+            "none".into()
+        } else {
+            available
+        },
+    })
+}
+
+/// The device that was opened.
+#[derive(Debug, Clone)]
+pub struct Opened {
+    pub device: String,
+    pub sample_rate: u32,
+    pub channels: u16,
+    pub sample_format: SampleFormat,
+}
+
+/// What the capture did, once it has stopped.
+#[derive(Debug, Clone, Copy)]
+pub struct CaptureSummary {
+    /// Seconds of device audio captured.
+    pub seconds: f64,
+    /// Samples sent, at the send rate.
+    pub samples_sent: u64,
+    /// Device frames lost because the ring was full (the capture thread fell
+    /// behind, e.g. because the server did not take the audio).
+    pub dropped_frames: u64,
+}
+
+/// A running capture; its chunks go to the receiver [`start`] returns.
+pub struct Capture {
+    pub opened: Opened,
+    stop: Arc<AtomicBool>,
+    thread: JoinHandle<Result<CaptureSummary, MicError>>,
+}
+
+/// Asks a capture to stop (from any thread, e.g. a Ctrl-C handler).
+#[derive(Debug, Clone)]
+pub struct Stopper(Arc<AtomicBool>);
+
+impl Stopper {
+    pub fn stop(&self) {
+        self.0.store(true, Ordering::Relaxed);
+    }
+}
+
+impl Capture {
+    pub fn stopper(&self) -> Stopper {
+        Stopper(self.stop.clone())
+    }
+
+    /// Waits for the capture thread: it ends once stopped, once the
+    /// duration is captured, or once the receiver is gone.
+    pub fn finish(self) -> Result<CaptureSummary, MicError> {
+        self.thread
+            .join()
+            .unwrap_or_else(|_| Err(MicError::Stream("the capture thread panicked".into())))
+    }
+}
+
+/// Length of the chunks sent.
+const CHUNK: Duration = Duration::from_millis(20);
+/// How long the ring holds, so the capture thread may stall that long
+/// without a frame lost.
+const RING_SECONDS: u32 = 2;
+/// How often the capture thread drains the ring: the callback cannot wake
+/// it without a system call, so it looks at a period well under a chunk.
+const POLL: Duration = Duration::from_millis(5);
+/// Chunks that may wait for the socket before the capture thread blocks
+/// (and, after RING_SECONDS more, frames are dropped and counted).
+const CHUNK_QUEUE: usize = 50;
+
+/// Opens the device and starts capturing; returns once the stream runs (or
+/// failed to start).
+pub fn start(options: MicOptions) -> Result<(Capture, mpsc::Receiver<Vec<f32>>), MicError> {
+    // Fail on a bad rate before any device is touched.
+    StreamResampler::new(options.send_rate, options.send_rate)?;
+    let (chunks_out, chunks) = mpsc::channel(CHUNK_QUEUE);
+    let (opened_out, opened) = std::sync::mpsc::channel();
+    let stop = Arc::new(AtomicBool::new(false));
+    let thread = {
+        let stop = stop.clone();
+        std::thread::Builder::new()
+            .name("recell-mic".into())
+            .spawn(move || capture(options, chunks_out, opened_out, &stop))
+            .map_err(|e| MicError::Stream(format!("starting the capture thread: {e}")))?
+    };
+    match opened.recv() {
+        Ok(opened) => Ok((
+            Capture {
+                opened,
+                stop,
+                thread,
+            },
+            chunks,
+        )),
+        // The thread ended before it opened the device: its result says why.
+        Err(_) => Err(thread
+            .join()
+            .unwrap_or_else(|_| Err(MicError::Stream("the capture thread panicked".into())))
+            .err()
+            .unwrap_or_else(|| MicError::Stream("the device did not open".into()))),
+    }
+}
+
+/// The capture thread: opens the device, then drains, resamples, chunks and
+/// sends until told to stop.
+fn capture(
+    options: MicOptions,
+    chunks: mpsc::Sender<Vec<f32>>,
+    opened_out: std::sync::mpsc::Sender<Opened>,
+    stop: &AtomicBool,
+) -> Result<CaptureSummary, MicError> {
+    let device = find_device(options.device.as_deref())?;
+    let name = device
+        .id()
+        .map_or_else(|_| device.to_string(), |id| id.to_string());
+    let config = device
+        .default_input_config()
+        .map_err(device_error(format!("reading the configuration of {name}")))?;
+    let (producer, consumer) = RingBuffer::new((config.sample_rate() * RING_SECONDS) as usize);
+    let dropped = Arc::new(AtomicU64::new(0));
+    let (failures_out, failures) = std::sync::mpsc::channel();
+    let stream = open_stream(&device, &config, producer, dropped.clone(), failures_out)
+        .map_err(device_error(format!("opening {name}")))?;
+    stream
+        .play()
+        .map_err(device_error(format!("starting {name}")))?;
+    let opened = Opened {
+        device: name,
+        sample_rate: config.sample_rate(),
+        channels: config.channels(),
+        sample_format: config.sample_format(),
+    };
+    let mut pipeline = SendPipeline::new(&options, opened.sample_rate, chunks)?;
+    // The caller waits for this; if it is gone, so is the stream.
+    let _ = opened_out.send(opened);
+    let limit = options
+        .duration
+        .map(|d| (d.as_secs_f64() * config.sample_rate() as f64).round() as u64);
+    let mut ring = consumer;
+    let failure = loop {
+        let reached = pipeline.drain(&mut ring, limit)?;
+        if let Ok(failure) = failures.try_recv() {
+            break Some(failure);
+        }
+        if reached || stop.load(Ordering::Relaxed) || pipeline.receiver_gone() {
+            break None;
+        }
+        if ring.is_empty() {
+            std::thread::sleep(POLL);
+        }
+    };
+    drop(stream);
+    pipeline.drain(&mut ring, limit)?;
+    let summary = pipeline.finish(dropped.load(Ordering::Relaxed))?;
+    match failure {
+        Some(failure) => Err(MicError::Stream(failure)),
+        None => Ok(summary),
+    }
+}
+
+/// Builds the input stream for the device's sample format.
+fn open_stream(
+    device: &cpal::Device,
+    config: &cpal::SupportedStreamConfig,
+    ring: Producer<f32>,
+    dropped: Arc<AtomicU64>,
+    failures: std::sync::mpsc::Sender<String>,
+) -> Result<cpal::Stream, cpal::Error> {
+    fn build<T>(
+        device: &cpal::Device,
+        config: &cpal::SupportedStreamConfig,
+        mut ring: Producer<f32>,
+        dropped: Arc<AtomicU64>,
+        failures: std::sync::mpsc::Sender<String>,
+    ) -> Result<cpal::Stream, cpal::Error>
+    where
+        T: SizedSample,
+        f32: FromSample<T>,
+    {
+        let channels = config.channels() as usize;
+        device.build_input_stream::<T, _, _>(
+            config.config(),
+            move |data, _| push_mono(data, channels, &mut ring, &dropped),
+            move |error| {
+                let _ = failures.send(error.to_string());
+            },
+            None,
+        )
+    }
+    // Each arm moves the ring and counters; only one runs.
+    match config.sample_format() {
+        SampleFormat::F32 => build::<f32>(device, config, ring, dropped, failures),
+        SampleFormat::I16 => build::<i16>(device, config, ring, dropped, failures),
+        SampleFormat::I32 => build::<i32>(device, config, ring, dropped, failures),
+        SampleFormat::U16 => build::<u16>(device, config, ring, dropped, failures),
+        SampleFormat::U8 => build::<u8>(device, config, ring, dropped, failures),
+        SampleFormat::F64 => build::<f64>(device, config, ring, dropped, failures),
+        other => Err(cpal::Error::with_message(
+            cpal::ErrorKind::UnsupportedConfig,
+            format!("{other} samples are not read by recell"),
+        )),
+    }
+}
+
+/// The audio callback's whole work: each frame mixed to mono (the mean of
+/// its channels, as WAV files are read) and pushed into the ring; a frame
+/// that finds the ring full is dropped and counted.
+fn push_mono<T>(data: &[T], channels: usize, ring: &mut Producer<f32>, dropped: &AtomicU64)
+where
+    T: Sample,
+    f32: FromSample<T>,
+{
+    let mut lost = 0;
+    for frame in data.chunks_exact(channels) {
+        let sum: f32 = frame.iter().map(|&s| f32::from_sample(s)).sum();
+        if ring.push(sum / channels as f32).is_err() {
+            lost += 1;
+        }
+    }
+    if lost > 0 {
+        dropped.fetch_add(lost, Ordering::Relaxed);
+    }
+}
+
+/// Device audio in, chunks at the send rate out (and into the recording).
+struct SendPipeline {
+    resampler: Option<StreamResampler>,
+    resampled: Vec<f32>,
+    chunk_samples: usize,
+    chunks: mpsc::Sender<Vec<f32>>,
+    receiver_gone: bool,
+    recorder: Option<Recorder>,
+    device_rate: u32,
+    captured: u64,
+    sent: u64,
+}
+
+struct Recorder {
+    path: PathBuf,
+    writer: hound::WavWriter<std::io::BufWriter<std::fs::File>>,
+}
+
+impl SendPipeline {
+    fn new(
+        options: &MicOptions,
+        device_rate: u32,
+        chunks: mpsc::Sender<Vec<f32>>,
+    ) -> Result<Self, MicError> {
+        let recorder = options
+            .record
+            .as_ref()
+            .map(|path| {
+                let spec = hound::WavSpec {
+                    channels: 1,
+                    sample_rate: options.send_rate,
+                    bits_per_sample: 32,
+                    sample_format: hound::SampleFormat::Float,
+                };
+                hound::WavWriter::create(path, spec)
+                    .map(|writer| Recorder {
+                        path: path.clone(),
+                        writer,
+                    })
+                    .map_err(|source| MicError::Record {
+                        path: path.clone(),
+                        source,
+                    })
+            })
+            .transpose()?;
+        Ok(Self {
+            resampler: Some(StreamResampler::new(device_rate, options.send_rate)?),
+            resampled: Vec::new(),
+            chunk_samples: (options.send_rate as f64 * CHUNK.as_secs_f64()).round() as usize,
+            chunks,
+            receiver_gone: false,
+            recorder,
+            device_rate,
+            captured: 0,
+            sent: 0,
+        })
+    }
+
+    fn receiver_gone(&self) -> bool {
+        self.receiver_gone
+    }
+
+    /// Takes what the ring holds (never past `limit` device frames in all)
+    /// and sends every whole chunk; true once the limit is reached.
+    fn drain(&mut self, ring: &mut Consumer<f32>, limit: Option<u64>) -> Result<bool, MicError> {
+        let room = limit.map_or(usize::MAX, |l| (l - self.captured) as usize);
+        let take = ring.slots().min(room);
+        if take > 0 {
+            let read = ring.read_chunk(take).expect("`take` slots are filled");
+            let (first, second) = read.as_slices();
+            let resampler = self.resampler.as_mut().expect("open until finish");
+            resampler.push(first, &mut self.resampled);
+            resampler.push(second, &mut self.resampled);
+            read.commit_all();
+            self.captured += take as u64;
+        }
+        self.send_chunks(false)?;
+        Ok(limit.is_some_and(|l| self.captured >= l))
+    }
+
+    /// Sends every whole chunk resampled so far; with `all`, the last part too.
+    fn send_chunks(&mut self, all: bool) -> Result<(), MicError> {
+        let mut start = 0;
+        while self.resampled.len() - start >= self.chunk_samples
+            || (all && start < self.resampled.len())
+        {
+            let end = (start + self.chunk_samples).min(self.resampled.len());
+            let chunk = self.resampled[start..end].to_vec();
+            start = end;
+            self.record(&chunk)?;
+            self.sent += chunk.len() as u64;
+            if !self.receiver_gone && self.chunks.blocking_send(chunk).is_err() {
+                self.receiver_gone = true;
+            }
+        }
+        self.resampled.drain(..start);
+        Ok(())
+    }
+
+    fn record(&mut self, chunk: &[f32]) -> Result<(), MicError> {
+        let Some(recorder) = self.recorder.as_mut() else {
+            return Ok(());
+        };
+        chunk
+            .iter()
+            .try_for_each(|&s| recorder.writer.write_sample(s))
+            .map_err(|source| MicError::Record {
+                path: recorder.path.clone(),
+                source,
+            })
+    }
+
+    /// Flushes the resampler's tail, sends it, closes the recording.
+    fn finish(mut self, dropped_frames: u64) -> Result<CaptureSummary, MicError> {
+        if let Some(resampler) = self.resampler.take() {
+            resampler.finish(&mut self.resampled);
+        }
+        self.send_chunks(true)?;
+        if let Some(recorder) = self.recorder.take() {
+            recorder
+                .writer
+                .finalize()
+                .map_err(|source| MicError::Record {
+                    path: recorder.path,
+                    source,
+                })?;
+        }
+        Ok(CaptureSummary {
+            seconds: self.captured as f64 / self.device_rate as f64,
+            samples_sent: self.sent,
+            dropped_frames,
+        })
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_callback_mixes_to_mono_and_counts_what_a_full_ring_drops() {
+        let (mut producer, mut consumer) = RingBuffer::new(3);
+        let dropped = AtomicU64::new(0);
+        // Four stereo frames of i16 into a ring of three.
+        let data: [i16; 8] = [16384, 0, -16384, -16384, 32767, 32767, 0, 0];
+        push_mono(&data, 2, &mut producer, &dropped);
+        let mono: Vec<f32> = std::iter::from_fn(|| consumer.pop().ok()).collect();
+        assert_eq!(mono, vec![0.25, -0.5, 32767.0 / 32768.0]);
+        assert_eq!(dropped.load(Ordering::Relaxed), 1);
+    }
+
+    #[test]
+    fn a_bad_send_rate_is_refused_before_any_device_is_opened() {
+        let options = MicOptions {
+            device: Some("no such device".into()),
+            send_rate: 1000,
+            duration: None,
+            record: None,
+        };
+        assert!(matches!(
+            start(options),
+            Err(MicError::Audio(AudioError::SampleRate(1000)))
+        ));
+    }
+}
