@@ -41,11 +41,13 @@ pub struct MicArgs {
     /// Stream the microphone instead of a file.
     #[arg(long, conflicts_with = "audio")]
     mic: bool,
-    /// The input device: an id as --list-devices prints it (host:device),
-    /// or a device's id or name. Default: the default input device.
+    /// The input device: an id as --list-devices prints it (host:device;
+    /// any cpal host, e.g. alsa:hw:0,0), or the id or name of a device of
+    /// the default host. Default: the default input device.
     #[arg(long, requires = "mic", env = "RECELL_MIC_DEVICE")]
     device: Option<String>,
-    /// List the input devices and exit.
+    /// List the input devices of the default host (PulseAudio where it
+    /// runs, else ALSA) and exit.
     #[arg(long)]
     list_devices: bool,
     /// Stop after this many seconds of captured audio (default: at Ctrl-C).

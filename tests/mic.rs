@@ -334,16 +334,22 @@ async fn ctrl_c_ends_a_microphone_stream_with_the_poses_of_all_it_sent() {
 
 #[tokio::test]
 async fn a_refused_microphone_session_is_a_clear_error_and_stops_the_capture() {
+    // The server refuses 24 kHz, the rate the client sends.
     let server = server(&["--max-sample-rate", "16000"]).await;
     let url = server.url();
     let said = blocking(move || {
         let mic = VirtualMic::start();
         let (succeeded, said) =
-            MicStream::start(&mic, ["--device", DEVICE, "--url", &url]).finish();
+            MicStream::start(&mic, ["--device", "Monitor of Null Output", "--url", &url]).finish();
         assert!(!succeeded, "{said}");
         said
     })
     .await;
+    // The device named by its description, not its id.
+    assert!(
+        said.contains("capturing from pulseaudio:vmic.monitor"),
+        "{said}"
+    );
     assert!(
         said.contains("bad_start") && said.contains("24000 Hz"),
         "{said}"

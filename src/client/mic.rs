@@ -24,8 +24,8 @@ use crate::audio::{AudioError, StreamResampler};
 #[derive(Debug, Clone)]
 pub struct MicOptions {
     /// A device id as `recell stream --list-devices` prints it
-    /// (`host:device`), or a device's id or name without the host; `None`:
-    /// the default input device.
+    /// (`host:device`, any host), or the id or name of a device of the
+    /// default host; `None`: the default input device.
     pub device: Option<String>,
     /// Rate of the audio sent to the server, Hz.
     pub send_rate: u32,
@@ -37,7 +37,10 @@ pub struct MicOptions {
 
 #[derive(Debug, thiserror::Error)]
 pub enum MicError {
-    #[error("no input device {wanted:?}; the input devices here are: {available}")]
+    #[error(
+        "no input device {wanted:?}; the default host's input devices are: {available} \
+         (another host's devices by their full id, e.g. alsa:hw:0,0)"
+    )]
     NoSuchDevice { wanted: String, available: String },
     #[error("no default input device (is a sound server such as PulseAudio running?)")]
     NoDefaultDevice,
@@ -77,52 +80,48 @@ pub struct DeviceListing {
     pub is_default: bool,
 }
 
-/// Every input device of every available host that can be opened.
+/// The input devices of the default host (PulseAudio where it runs, else
+/// ALSA) that can be opened. Other hosts' devices are reached by their full
+/// id; listing them here would also fill the terminal with ALSA's probing
+/// messages for every plugin that is not set up.
 pub fn input_devices() -> Result<Vec<DeviceListing>, MicError> {
-    let default_id = cpal::default_host()
+    let host = cpal::default_host();
+    let default_id = host
         .default_input_device()
         .and_then(|device| device.id().ok());
-    let mut listings = Vec::new();
-    for host_id in cpal::available_hosts() {
-        let Ok(host) = cpal::host_from_id(host_id) else {
-            continue;
-        };
-        let devices = host
-            .input_devices()
-            .map_err(device_error(format!("listing the devices of {host_id}")))?;
-        for device in devices {
-            let Ok(id) = device.id() else { continue };
+    let devices = host.input_devices().map_err(device_error(format!(
+        "listing the devices of {}",
+        host.id()
+    )))?;
+    Ok(devices
+        .filter_map(|device| {
+            let id = device.id().ok()?;
             // A device without a default configuration cannot be opened.
-            let Ok(config) = device.default_input_config() else {
-                continue;
-            };
-            let config = format!(
-                "{} ch, {} Hz, {}",
-                config.channels(),
-                config.sample_rate(),
-                config.sample_format()
-            );
-            listings.push(DeviceListing {
+            let config = device.default_input_config().ok()?;
+            Some(DeviceListing {
                 is_default: default_id.as_ref() == Some(&id),
-                id: id.to_string(),
                 name: device.description().map_or_else(
                     |_| id.id().to_string(),
                     |description| description.name().to_string(),
                 ),
-                config,
-            });
-        }
-    }
-    Ok(listings)
+                config: format!(
+                    "{} ch, {} Hz, {}",
+                    config.channels(),
+                    config.sample_rate(),
+                    config.sample_format()
+                ),
+                id: id.to_string(),
+            })
+        })
+        .collect())
 }
 
-/// The device `--device` names: a full `host:device` id, else a device
-/// whose id or name (on any host) equals it.
+/// The device `--device` names: a full `host:device` id (any host), else a
+/// device of the default host whose id or name equals it.
 fn find_device(wanted: Option<&str>) -> Result<cpal::Device, MicError> {
+    let host = cpal::default_host();
     let Some(wanted) = wanted else {
-        return cpal::default_host()
-            .default_input_device()
-            .ok_or(MicError::NoDefaultDevice);
+        return host.default_input_device().ok_or(MicError::NoDefaultDevice);
     };
     if let Ok(id) = wanted.parse::<cpal::DeviceId>()
         && let Some(device) = cpal::host_from_id(id.host())
@@ -131,20 +130,16 @@ fn find_device(wanted: Option<&str>) -> Result<cpal::Device, MicError> {
     {
         return Ok(device);
     }
-    for host_id in cpal::available_hosts() {
-        let Ok(host) = cpal::host_from_id(host_id) else {
-            continue;
-        };
-        let Ok(devices) = host.input_devices() else {
-            continue;
-        };
-        for device in devices {
-            let id_matches = device.id().is_ok_and(|id| id.id() == wanted);
-            let name_matches = device.description().is_ok_and(|d| d.name() == wanted);
-            if id_matches || name_matches {
-                return Ok(device);
-            }
-        }
+    let named = |device: &cpal::Device| {
+        device.id().is_ok_and(|id| id.id() == wanted)
+            || device.description().is_ok_and(|d| d.name() == wanted)
+    };
+    if let Some(device) = host
+        .input_devices()
+        .ok()
+        .and_then(|mut devices| devices.find(named))
+    {
+        return Ok(device);
     }
     let available = input_devices()?
         .iter()
@@ -266,14 +261,56 @@ fn capture(
     opened_out: std::sync::mpsc::Sender<Opened>,
     stop: &AtomicBool,
 ) -> Result<CaptureSummary, MicError> {
-    let device = find_device(options.device.as_deref())?;
+    let mut input = open_input(options.device.as_deref())?;
+    let device_rate = input.opened.sample_rate;
+    let mut pipeline = SendPipeline::new(&options, device_rate, chunks)?;
+    // The caller waits for this; if it is gone, so is the stream.
+    let _ = opened_out.send(input.opened.clone());
+    let limit = options
+        .duration
+        .map(|d| (d.as_secs_f64() * device_rate as f64).round() as u64);
+    let failure = loop {
+        let reached = pipeline.drain(&mut input.ring, limit)?;
+        if let Ok(failure) = input.failures.try_recv() {
+            break Some(failure);
+        }
+        if reached || stop.load(Ordering::Relaxed) || pipeline.receiver_gone() {
+            break None;
+        }
+        if input.ring.is_empty() {
+            std::thread::sleep(POLL);
+        }
+    };
+    drop(input.stream);
+    pipeline.drain(&mut input.ring, limit)?;
+    let summary = pipeline.finish(input.dropped.load(Ordering::Relaxed))?;
+    match failure {
+        Some(failure) => Err(MicError::Stream(failure)),
+        None => Ok(summary),
+    }
+}
+
+/// A running input stream and what the capture thread reads of it.
+struct Input {
+    stream: cpal::Stream,
+    ring: Consumer<f32>,
+    /// Frames the callback found no room for.
+    dropped: Arc<AtomicU64>,
+    /// Errors cpal reported on the stream.
+    failures: std::sync::mpsc::Receiver<String>,
+    opened: Opened,
+}
+
+/// Finds the device, opens it at its default configuration and starts it.
+fn open_input(wanted: Option<&str>) -> Result<Input, MicError> {
+    let device = find_device(wanted)?;
     let name = device
         .id()
         .map_or_else(|_| device.to_string(), |id| id.to_string());
     let config = device
         .default_input_config()
         .map_err(device_error(format!("reading the configuration of {name}")))?;
-    let (producer, consumer) = RingBuffer::new((config.sample_rate() * RING_SECONDS) as usize);
+    let (producer, ring) = RingBuffer::new((config.sample_rate() * RING_SECONDS) as usize);
     let dropped = Arc::new(AtomicU64::new(0));
     let (failures_out, failures) = std::sync::mpsc::channel();
     let stream = open_stream(&device, &config, producer, dropped.clone(), failures_out)
@@ -281,38 +318,18 @@ fn capture(
     stream
         .play()
         .map_err(device_error(format!("starting {name}")))?;
-    let opened = Opened {
-        device: name,
-        sample_rate: config.sample_rate(),
-        channels: config.channels(),
-        sample_format: config.sample_format(),
-    };
-    let mut pipeline = SendPipeline::new(&options, opened.sample_rate, chunks)?;
-    // The caller waits for this; if it is gone, so is the stream.
-    let _ = opened_out.send(opened);
-    let limit = options
-        .duration
-        .map(|d| (d.as_secs_f64() * config.sample_rate() as f64).round() as u64);
-    let mut ring = consumer;
-    let failure = loop {
-        let reached = pipeline.drain(&mut ring, limit)?;
-        if let Ok(failure) = failures.try_recv() {
-            break Some(failure);
-        }
-        if reached || stop.load(Ordering::Relaxed) || pipeline.receiver_gone() {
-            break None;
-        }
-        if ring.is_empty() {
-            std::thread::sleep(POLL);
-        }
-    };
-    drop(stream);
-    pipeline.drain(&mut ring, limit)?;
-    let summary = pipeline.finish(dropped.load(Ordering::Relaxed))?;
-    match failure {
-        Some(failure) => Err(MicError::Stream(failure)),
-        None => Ok(summary),
-    }
+    Ok(Input {
+        stream,
+        ring,
+        dropped,
+        failures,
+        opened: Opened {
+            device: name,
+            sample_rate: config.sample_rate(),
+            channels: config.channels(),
+            sample_format: config.sample_format(),
+        },
+    })
 }
 
 /// Builds the input stream for the device's sample format.
