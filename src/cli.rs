@@ -310,19 +310,20 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             if mic.list_devices {
                 return list_input_devices();
             }
-            let mut plan = StreamPlan {
+            let words = words.as_deref().map(read_transcript).transpose()?;
+            let plan = |sample_rate| StreamPlan {
                 url,
                 api_key,
-                sample_rate: mic.send_rate,
-                words: words.as_deref().map(read_transcript).transpose()?,
+                sample_rate,
+                words,
                 rotation,
             };
             if mic.mic {
-                return stream_microphone(plan, &mic, &outputs);
+                return stream_microphone(plan(mic.send_rate), &mic, &outputs);
             }
             let audio = audio.expect("clap requires AUDIO without --mic");
             let pcm = read_wav(&audio)?;
-            plan.sample_rate = pcm.sample_rate;
+            let plan = plan(pcm.sample_rate);
             let audio = Audio::Recording {
                 samples: pcm.samples,
                 pace,

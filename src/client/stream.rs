@@ -13,6 +13,7 @@ use std::time::Duration;
 
 use serde_json::json;
 use tokio::sync::mpsc;
+use tokio::task::JoinHandle;
 use tokio::time::{Instant, sleep_until};
 use tokio_tungstenite::tungstenite::Message;
 
@@ -98,27 +99,7 @@ pub async fn stream(
         let message = json!({"type": "words", "words": words}).to_string();
         send(&mut writer, Message::text(message)).await?;
     }
-    let (mut clock, sender) = match audio {
-        Audio::Recording { samples, pace } => {
-            let schedule = Schedule::new(plan.sample_rate, samples.len(), CHUNK);
-            let started = Instant::now();
-            let clock = match pace {
-                Pace::Realtime => SendClock::Schedule { schedule, started },
-                Pace::Asap => SendClock::Untimed,
-            };
-            let sender = send_recording(samples, pace, schedule, started, writer);
-            (clock, tokio::spawn(sender))
-        }
-        Audio::Live(chunks) => {
-            let (marks_out, marks) = mpsc::unbounded_channel();
-            let clock = SendClock::Sent {
-                marks,
-                pending: VecDeque::new(),
-                sample_rate: plan.sample_rate,
-            };
-            (clock, tokio::spawn(send_live(chunks, marks_out, writer)))
-        }
-    };
+    let (mut clock, sender) = start_sending(audio, plan.sample_rate, writer);
     let mut streamed = Streamed {
         poses: Vec::new(),
         skeleton,
@@ -162,6 +143,36 @@ pub async fn stream(
     sender.await.map_err(|_| ConnectionError::Closed)??;
     streamed.audio_seconds = end.audio_seconds.unwrap_or_default();
     Ok(streamed)
+}
+
+/// Starts the task that sends the audio, then `end`; returns the clock that
+/// says when each frame's audio went out.
+fn start_sending(
+    audio: Audio,
+    sample_rate: u32,
+    writer: Writer,
+) -> (SendClock, JoinHandle<Result<(), ConnectionError>>) {
+    match audio {
+        Audio::Recording { samples, pace } => {
+            let schedule = Schedule::new(sample_rate, samples.len(), CHUNK);
+            let started = Instant::now();
+            let clock = match pace {
+                Pace::Realtime => SendClock::Schedule { schedule, started },
+                Pace::Asap => SendClock::Untimed,
+            };
+            let sender = send_recording(samples, pace, schedule, started, writer);
+            (clock, tokio::spawn(sender))
+        }
+        Audio::Live(chunks) => {
+            let (marks_out, marks) = mpsc::unbounded_channel();
+            let clock = SendClock::Sent {
+                marks,
+                pending: VecDeque::new(),
+                sample_rate,
+            };
+            (clock, tokio::spawn(send_live(chunks, marks_out, writer)))
+        }
+    }
 }
 
 /// When the audio that made a frame computable went out.
