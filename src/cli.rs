@@ -559,16 +559,7 @@ fn stream_microphone(
     outputs: &StreamOutputs,
 ) -> anyhow::Result<()> {
     use crate::client::mic;
-    let duration = args
-        .duration
-        .map(|seconds| {
-            anyhow::ensure!(
-                seconds.is_finite() && seconds > 0.0,
-                "--duration must be a positive number of seconds, not {seconds}"
-            );
-            Ok(std::time::Duration::from_secs_f64(seconds))
-        })
-        .transpose()?;
+    let duration = args.duration.map(duration_flag).transpose()?;
     let options = mic::MicOptions {
         device: args.device.clone(),
         send_rate: args.send_rate,
@@ -606,6 +597,15 @@ fn stream_microphone(
     Ok(())
 }
 
+/// The `--duration` of `recell load` and `recell stream --mic`.
+fn duration_flag(seconds: f64) -> anyhow::Result<std::time::Duration> {
+    anyhow::ensure!(
+        seconds.is_finite() && seconds > 0.0,
+        "--duration must be a positive number of seconds, not {seconds}"
+    );
+    Ok(std::time::Duration::from_secs_f64(seconds))
+}
+
 fn load_plan(
     url: String,
     sessions: usize,
@@ -615,10 +615,7 @@ fn load_plan(
     api_key: Option<String>,
 ) -> anyhow::Result<LoadPlan> {
     anyhow::ensure!(sessions > 0, "--sessions must be at least 1");
-    anyhow::ensure!(
-        duration.is_finite() && duration > 0.0,
-        "--duration must be a positive number of seconds, not {duration}"
-    );
+    let duration = duration_flag(duration)?;
     let pcm = read_wav(wav)?;
     let samples = pcm
         .samples
@@ -629,7 +626,7 @@ fn load_plan(
         url,
         api_key,
         sessions,
-        duration: std::time::Duration::from_secs_f64(duration),
+        duration,
         samples: Arc::new(samples),
         sample_rate: pcm.sample_rate,
         words: words.map(read_transcript).transpose()?.map(Arc::new),

@@ -17,7 +17,7 @@ use std::sync::Arc;
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
 use std::time::{Duration, Instant};
 
-use client::{TestServer, generated_lines};
+use client::{TestServer, generated_lines, read_lines};
 use recell::audio::{StreamResampler, read_wav};
 use recell::model::Model;
 use recell::server::ServerConfig;
@@ -211,14 +211,6 @@ async fn server(flags: &[&str]) -> TestServer {
 /// Runs blocking process work beside the server's async tasks.
 async fn blocking<T: Send + 'static>(work: impl FnOnce() -> T + Send + 'static) -> T {
     tokio::task::spawn_blocking(work).await.unwrap()
-}
-
-fn read_lines(path: &Path) -> Vec<String> {
-    std::fs::read_to_string(path)
-        .unwrap()
-        .lines()
-        .map(str::to_string)
-        .collect()
 }
 
 /// Where a test has `recell stream --mic` write the audio sent and the poses.

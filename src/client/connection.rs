@@ -14,6 +14,8 @@ use tokio_tungstenite::tungstenite::Message;
 use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 
+use crate::text::WordSpan;
+
 pub type Socket = WebSocketStream<MaybeTlsStream<TcpStream>>;
 pub type Writer = SplitSink<Socket, Message>;
 pub type Reader = SplitStream<Socket>;
@@ -212,6 +214,12 @@ impl Schedule {
 /// the audio up to the end of frame `frame + latency_frames`.
 pub fn samples_to_compute(frame: u64, latency_frames: u64, sample_rate: u32, fps: f64) -> u64 {
     ((frame + 1 + latency_frames) as f64 * sample_rate as f64 / fps).ceil() as u64
+}
+
+/// Sends a `words` message.
+pub async fn send_words(writer: &mut Writer, words: &[WordSpan]) -> Result<(), ConnectionError> {
+    let message = serde_json::json!({"type": "words", "words": words}).to_string();
+    send(writer, Message::text(message)).await
 }
 
 /// Sends `end`.

@@ -23,6 +23,7 @@ use tokio_tungstenite::tungstenite::Message;
 
 use super::connection::{
     ConnectionError, Received, Schedule, Writer, open, receive_until_end, send, send_end,
+    send_words,
 };
 use crate::text::WordSpan;
 
@@ -298,12 +299,15 @@ async fn send_audio(
             && let Some(pass) = samples.clone().find(|s| s % clip == 0).map(|s| s / clip)
         {
             let shift = pass as f64 * clip_seconds;
-            let words: Vec<_> = words
+            let words: Vec<WordSpan> = words
                 .iter()
-                .map(|w| json!({"word": w.word, "start": w.start + shift, "end": w.end + shift}))
+                .map(|w| WordSpan {
+                    word: w.word.clone(),
+                    start: w.start + shift,
+                    end: w.end + shift,
+                })
                 .collect();
-            let message = json!({"type": "words", "words": words}).to_string();
-            send(&mut writer, Message::text(message)).await?;
+            send_words(&mut writer, &words).await?;
         }
         let bytes: Vec<u8> = samples
             .flat_map(|s| plan.samples[s % clip].to_le_bytes())

@@ -202,10 +202,15 @@ impl Capture {
     /// Waits for the capture thread: it ends once stopped, once the
     /// duration is captured, or once the receiver is gone.
     pub fn finish(self) -> Result<CaptureSummary, MicError> {
-        self.thread
-            .join()
-            .unwrap_or_else(|_| Err(MicError::Stream("the capture thread panicked".into())))
+        join(self.thread)
     }
+}
+
+/// The capture thread's result; a panic there is an error here.
+fn join(thread: JoinHandle<Result<CaptureSummary, MicError>>) -> Result<CaptureSummary, MicError> {
+    thread
+        .join()
+        .unwrap_or_else(|_| Err(MicError::Stream("the capture thread panicked".into())))
 }
 
 /// Length of the chunks sent.
@@ -245,9 +250,7 @@ pub fn start(options: MicOptions) -> Result<(Capture, mpsc::Receiver<Vec<f32>>),
             chunks,
         )),
         // The thread ended before it opened the device: its result says why.
-        Err(_) => Err(thread
-            .join()
-            .unwrap_or_else(|_| Err(MicError::Stream("the capture thread panicked".into())))
+        Err(_) => Err(join(thread)
             .err()
             .unwrap_or_else(|| MicError::Stream("the device did not open".into()))),
     }

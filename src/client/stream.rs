@@ -19,7 +19,7 @@ use tokio_tungstenite::tungstenite::Message;
 
 use super::connection::{
     ConnectionError, Received, Schedule, Writer, open, receive_until_end, samples_to_compute, send,
-    send_end,
+    send_end, send_words,
 };
 use crate::motion::Skeleton;
 use crate::stream::{Pose, RotationFormat};
@@ -96,8 +96,7 @@ pub async fn stream(
         .and_then(|s| Skeleton::from_json(&s.to_string()).ok())
         .ok_or_else(|| ConnectionError::Protocol("`ready` has no usable skeleton".into()))?;
     if let Some(words) = &plan.words {
-        let message = json!({"type": "words", "words": words}).to_string();
-        send(&mut writer, Message::text(message)).await?;
+        send_words(&mut writer, words).await?;
     }
     let (mut clock, sender) = start_sending(audio, plan.sample_rate, writer);
     let mut streamed = Streamed {

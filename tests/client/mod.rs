@@ -348,7 +348,12 @@ pub fn generated_lines(wav: &str, words: Option<&str>, rotation: &str) -> Vec<St
     }
     let status = command.status().unwrap();
     assert!(status.success());
-    std::fs::read_to_string(&path)
+    read_lines(&path)
+}
+
+/// The lines of a text file.
+pub fn read_lines(path: &Path) -> Vec<String> {
+    std::fs::read_to_string(path)
         .unwrap()
         .lines()
         .map(str::to_string)
