@@ -1,7 +1,8 @@
 """python -m recell_train.card --bundle DIR --corpus CORPUS: write the bundle's
 MODEL_CARD.md from what the bundle and its corpus record (bundle.json,
-metrics.json from recell_train.evaluate, corpus.json from the generator) and
-copy the run's loss curves beside it."""
+metrics.json and speech-metrics.json from recell_train.evaluate --data and
+--speech, corpus.json from the generator) and copy the run's loss curves
+beside it."""
 
 from __future__ import annotations
 
@@ -14,11 +15,15 @@ from pathlib import Path
 METRIC_ROWS = [
     ("acceleration_cm_s2", "average acceleration, upper body (cm/s²)"),
     ("jerk_cm_s3", "average jerk, upper body (cm/s³)"),
+    ("wrist_jerk_cm_s3", "average jerk, wrists (cm/s³)"),
     ("wrist_speed_mean_cm_s", "mean wrist speed (cm/s)"),
+    ("wrist_speed_speaking_cm_s", "mean wrist speed while someone speaks (cm/s)"),
     ("hellinger_wrist_speed_vs_natural", "Hellinger distance of wrist-speed histograms to natural (0 best)"),
+    ("frozen_longest_s", "longest frozen stretch while speaking (s)"),
     ("beat_consistency", "beat consistency with audio onsets (σ 0.1 s)"),
-    ("coupling_matched", "speech–motion coupling, own audio"),
-    ("coupling_mismatched", "speech–motion coupling, another clip's audio"),
+    ("coupling_matched", "speech–motion coupling r, own audio"),
+    ("coupling_mismatched", "speech–motion coupling r, shifted audio"),
+    ("coupling_gain", "coupling gain (matched − mismatched)"),
 ]
 
 
@@ -33,22 +38,44 @@ def corpus_section(corpus: dict) -> str:
         f"{corpus['speaker_speech_hours']} h are the target speaker's words and {corpus['partner_speech_hours']} h "
         f"a partner's; generated in {corpus['generation_seconds']} s with seed {corpus['seed']}.\n"
         f"- Speaker voices by engine: " + ", ".join(f"{n} {e}" for e, n in sorted(engines.items())) + ".\n"
-        f"- {partner} clips hold partner speech (another voice, 4–14 dB quieter, not in the transcript; the target "
+        f"- {partner} clips hold partner speech (another voice, 14–24 dB quieter, not in the transcript; the target "
         f"speaker listens); {noisy} have background noise (white, pink or brown, SNR 15–40 dB); {limited} are "
         "band-limited to 8 kHz; every sentence has its own level (−6 to +3 dB).\n"
     )
 
 
-def metrics_table(metrics: dict) -> str:
-    modes = [
-        ("natural", "ground truth"),
-        ("with_transcript", "model, with transcript"),
-        ("audio_only", "model, audio only"),
-    ]
+def metrics_table(metrics: dict, modes: list[tuple[str, str]]) -> str:
     lines = ["| metric | " + " | ".join(label for _, label in modes) + " |", "|---" * (len(modes) + 1) + "|"]
     for key, label in METRIC_ROWS:
-        lines.append(f"| {label} | " + " | ".join(str(metrics[mode][key]) for mode, _ in modes) + " |")
+        values = [metrics[mode].get(key) for mode, _ in modes]
+        if any(v is not None for v in values):
+            lines.append(f"| {label} | " + " | ".join("–" if v is None else str(v) for v in values) + " |")
     return "\n".join(lines)
+
+
+VALIDATION_MODES = [
+    ("natural", "ground truth"),
+    ("with_transcript", "model, with transcript"),
+    ("audio_only", "model, audio only"),
+]
+SPEECH_MODES = [("with_transcript", "with transcript"), ("audio_only", "audio only")]
+
+
+def speech_section(bundle: Path) -> str:
+    """The table of metrics on real recordings, when the bundle was evaluated on them."""
+    path = bundle / "speech-metrics.json"
+    if not path.is_file():
+        return "Not evaluated on real recordings (`python -m recell_train.evaluate --speech DIR`)."
+    speech = json.loads(path.read_text())
+    recordings = speech["recordings"]
+    seconds = sum(r["seconds"] for r in recordings.values())
+    with_words = sum(1 for r in recordings.values() if r["transcript"])
+    return (
+        f"On {len(recordings)} real recordings of human speech ({seconds / 60:.1f} min, `{Path(speech['data']).name}`; "
+        f"{with_words} with word transcripts, so the transcript column covers those only), which the model never "
+        f"heard, computed by `python -m recell_train.evaluate --speech` (`speech-metrics.json` beside this card "
+        f"holds every recording's figures):\n\n" + metrics_table(speech, SPEECH_MODES)
+    )
 
 
 def quality_remark(metrics: dict) -> str:
@@ -62,6 +89,20 @@ def quality_remark(metrics: dict) -> str:
             "Treat this bundle as a working default for the plumbing, not as a good gesture model."
         )
     return remark + "."
+
+
+def selection_line(provenance: dict) -> str:
+    selected = provenance.get("selected_epoch")
+    ae_epoch = provenance.get("selected_ae_epoch")
+    autoencoder = f"The auto-encoder is that of epoch {ae_epoch}, the lowest validation loss. " if ae_epoch else ""
+    if not selected:
+        return autoencoder + "The ReCell weights are those of the last epoch."
+    return autoencoder + (
+        f"The ReCell weights are those of epoch {selected['epoch']}, kept by the free-running check after every "
+        f"epoch (held-out clips run freely from a zero start: the lowest latent MSE among epochs whose poses "
+        f"move at least {provenance['config']['selection_motion_ratio']} as much as the ground truth's; this one: "
+        f"MSE {selected['free_mse']:.4f}, motion ratio {selected['motion_ratio']:.2f})."
+    )
 
 
 def write_card(bundle: Path, corpus_dir: Path, run: Path | None) -> Path:
@@ -84,9 +125,12 @@ folders (training/README.md).
 
 ## Data
 {corpus_section(corpus)}
-- Motion: GENEA 2022 skeleton (83 joints, 30 fps); beat gestures with preparation, stroke and retraction timed
-  to word onsets, one- and two-handed, four hand shapes, amplitude following loudness; head nods and tilts;
-  torso lean, weight shift, breathing; relaxed rest pose and listener nods while the partner talks.
+- Motion: GENEA 2022 skeleton (83 joints, 30 fps), generated from the speech it goes with: a gesture unit per
+  phrase (preparation, beat strokes on the loudness peaks of the syllables, hold, retraction at the pause);
+  hands, gesture space and hand shape follow how loud the phrase is spoken, and the arm follows the loudness
+  between strokes; head nods on the syllable peaks and tilts per phrase; torso lean, weight shift, breathing;
+  relaxed rest pose and listener nods while the partner talks. Random draws are per clip (the speaker's
+  habits: preferred hand, amplitude, rest pose), never per phrase.
 
 ## Model
 ReCell as in the paper (§3.2–3.4): highway frame encoder (3 × 150), bidirectional GRU (150) read at the window
@@ -105,6 +149,7 @@ sub-sequences had the text and the flag zeroed, so the model also gestures from 
   {config["difference_loss_weight"]} × MSE of frame differences; Adam, learning rate {config["learning_rate"]};
   seed {config["seed"]}.
 - Took {minutes:.0f} min on {provenance["machine"]} (torch {provenance["torch"]}, CPU only).
+- {selection_line(provenance)}
 - Loss curves: `loss.png` beside this card.
 
 ![loss curves](loss.png)
@@ -118,12 +163,16 @@ Generated for held-out clip val_synth_0000 with its transcript, 20–24 s (`gene
 On the {metrics["clips"]} held-out synthetic clips (val/), against their ground truth, computed by
 `python -m recell_train.evaluate` (definitions in its module documentation):
 
-{metrics_table(metrics)}
+{metrics_table(metrics, VALIDATION_MODES)}
 
-Coupling is the correlation of wrist speed with the loudness of the audio (the mix, partner included); the
-matched–mismatched gap is what says the motion follows its own speech.
+Coupling is the correlation of hand speed with the loudness envelope of the audio (the mix, partner included),
+at the best lag within ±0.5 s; the gain over the same with the audio shifted by 5 s or more is what says the
+motion follows its own speech.
 
 {quality_remark(metrics)}
+
+### Real voices
+{speech_section(bundle)}
 
 ## Limits
 - Synthetic voices and procedural motion only: expect the generator's gesture repertoire, not human variety.

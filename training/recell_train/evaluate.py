@@ -1,19 +1,34 @@
-"""python -m recell_train.evaluate --bundle DIR --data GENEA_DIR: objective
-metrics of a bundle on held-out clips (GENEA_DIR/val) against their ground
+"""python -m recell_train.evaluate --bundle DIR (--data GENEA_DIR | --speech DIR):
+objective metrics of a bundle.
+
+With --data: on the held-out clips (GENEA_DIR/val) against their ground
 truth, in both modes (with the transcript, and audio only), written to
-DIR/metrics.json.
+DIR/metrics.json. With --speech: on a folder of speech recordings without
+motion (every *.wav in it; a .TextGrid or .tsv of the same name adds the
+transcript mode), per recording and over all, written to --out or printed.
 
 All metrics work on 3-D joint positions (from `recell positions`):
 - average acceleration and jerk (second and third finite differences, norm
-  per joint, times fps^2 and fps^3) of the upper body, cm/s^2 and cm/s^3;
+  per joint, times fps^2 and fps^3) of the upper body, and the jerk of the
+  wrists alone, cm/s^2 and cm/s^3;
+- mean wrist speed (both wrists, cm/s), over all frames and over the frames
+  where the speaker talks;
 - Hellinger distance between the histograms of wrist speeds of generated and
   natural motion, sqrt(1 - sum sqrt(p q)), 0 = identical;
 - beat consistency: motion beats (local minima of upper-body speed) scored by
   exp(-d^2 / (2 sigma^2)) with d the distance to the nearest audio onset
   (librosa), sigma 0.1 s, averaged over beats;
-- speech-motion coupling: correlation of wrist speed with the loudness of the
-  speech, for motion with its own audio (matched) and with another clip's
-  audio (mismatched), the GENEA 2022 appropriateness idea in objective form.
+- speech-motion coupling: loudness envelope = 20 log10 of the RMS of each
+  1/30 s of the audio; hand speed = the summed speed of both wrists; both
+  smoothed by a 15-frame moving average; matched r = the largest Pearson r
+  over lags of -15..15 frames; mismatched r = the mean of the same with the
+  envelope circularly shifted by 12 evenly spaced offsets at least 5 s from
+  zero; gain = matched - mismatched (clips under 10.5 s have none);
+- the longest frozen stretch: the longest run of frames, while the speaker
+  talks, in which both wrists move slower than 2 cm/s (each wrist's speed
+  smoothed by the same 15-frame moving average, so that jitter of a few
+  millimetres does not count as a gesture; seconds, over 3 s counts as
+  frozen). Talking is found from the audio alone (`talking`).
 """
 
 from __future__ import annotations
@@ -26,6 +41,7 @@ from pathlib import Path
 
 import librosa
 import numpy as np
+from scipy.ndimage import binary_closing, binary_opening
 from scipy.signal import argrelextrema
 from tqdm import tqdm
 
@@ -33,7 +49,7 @@ from recell_train import recell
 from recell_train.data import DataError
 from recell_train.infer import speech_features, write_bvh
 from recell_train.reference import Trained, generate
-from recell_train.synth.corpus import frame_rms
+from recell_train.synth.corpus import level_db
 from recell_train.synth.motion import FPS
 
 UPPER_BODY = [
@@ -55,6 +71,10 @@ UPPER_BODY = [
 WRISTS = ["b_l_wrist", "b_r_wrist"]
 SPEED_BINS = np.arange(0.0, 305.0, 5.0)  # cm/s
 BEAT_SIGMA = 0.1  # seconds
+COUPLING_SMOOTHING = 15  # frames of the moving average on envelope and hand speed
+COUPLING_LAGS = 15  # frames either way
+MISMATCH_OFFSETS, MISMATCH_MIN_SECONDS = 12, 5.0
+FROZEN_SPEED, FROZEN_SECONDS = 2.0, 3.0  # cm/s, s
 
 
 def joint_indices(skeleton: dict, names: list[str]) -> list[int]:
@@ -97,67 +117,181 @@ def beat_consistency(beats: np.ndarray, onsets: np.ndarray) -> float:
     return float(np.exp(-(distance**2) / (2 * BEAT_SIGMA**2)).mean())
 
 
-def coupling(positions: np.ndarray, wrists: list[int], level: np.ndarray) -> float:
+def moving_average(values: np.ndarray, frames: int = COUPLING_SMOOTHING) -> np.ndarray:
+    return np.convolve(values, np.ones(frames) / frames, mode="same")
+
+
+def hand_speed(positions: np.ndarray, wrists: list[int]) -> np.ndarray:
+    """(frames,) summed speed of both wrists, cm/s; frame t holds the step from t - 1 to t."""
     speed = speeds(positions, wrists).sum(axis=1)
-    n = min(len(speed), len(level) - 1)
-    smooth = np.ones(15) / 15  # half a second: gesture follows the speech envelope, not each syllable
-    a, b = np.convolve(speed[:n], smooth, "same"), np.convolve(level[1 : n + 1], smooth, "same")
-    return float(np.corrcoef(a, b)[0, 1])
+    return np.concatenate([speed[:1], speed])
+
+
+def best_lagged_r(envelope: np.ndarray, speed: np.ndarray) -> float:
+    """The largest Pearson r of envelope[t] with speed[t + lag] over the lags."""
+    best = -1.0
+    for lag in range(-COUPLING_LAGS, COUPLING_LAGS + 1):
+        a = envelope[max(0, -lag) : len(envelope) - max(0, lag)]
+        b = speed[max(0, lag) : len(speed) - max(0, -lag)]
+        if a.std() > 0 and b.std() > 0:
+            best = max(best, float(np.corrcoef(a, b)[0, 1]))
+    return best
+
+
+def coupling(level: np.ndarray, positions: np.ndarray, wrists: list[int]) -> dict | None:
+    """Matched r, mismatched r and their gap (module documentation); None for a short clip."""
+    n = min(len(level), len(positions))
+    margin = int(MISMATCH_MIN_SECONDS * FPS)
+    if n <= 2 * margin + COUPLING_SMOOTHING:
+        return None
+    envelope = moving_average(level[:n])
+    speed = moving_average(hand_speed(positions[:n], wrists))
+    matched = best_lagged_r(envelope, speed)
+    offsets = np.linspace(margin, n - margin, MISMATCH_OFFSETS).round().astype(int)
+    mismatched = float(np.mean([best_lagged_r(np.roll(envelope, k), speed) for k in offsets]))
+    return {"matched": matched, "mismatched": mismatched, "gain": matched - mismatched}
+
+
+def talking(level: np.ndarray) -> np.ndarray:
+    """(frames,) True where someone speaks, from the loudness envelope alone: within 30 dB of the
+    recording's loud level and 10 dB above its noise floor, pauses under 0.5 s bridged."""
+    envelope = np.convolve(level, np.ones(5) / 5, mode="same")
+    threshold = max(np.percentile(envelope, 10) + 10.0, np.percentile(envelope, 95) - 30.0)
+    voiced = envelope > threshold
+    voiced = binary_closing(voiced, np.ones(int(0.5 * FPS)))
+    return binary_opening(voiced, np.ones(int(0.2 * FPS)))
+
+
+def longest_run(mask: np.ndarray) -> int:
+    best = run = 0
+    for value in mask:
+        run = run + 1 if value else 0
+        best = max(best, run)
+    return best
+
+
+def frozen_seconds(positions: np.ndarray, wrists: list[int], speaking: np.ndarray) -> float:
+    """The longest stretch of talking frames in which both wrists are slower than FROZEN_SPEED."""
+    smoothed = np.stack([moving_average(wrist) for wrist in speeds(positions, wrists).T], axis=1)
+    still = (smoothed < FROZEN_SPEED).all(axis=1)
+    n = min(len(still), len(speaking) - 1)
+    return longest_run(still[:n] & speaking[1 : n + 1]) / FPS
+
+
+def wrist_jerk(positions: np.ndarray, wrists: list[int]) -> float:
+    return acceleration_and_jerk(positions, wrists)[1]
+
+
+def rounded(value: float | None, digits: int) -> float | None:
+    return None if value is None else round(float(value), digits)
+
+
+def summary(items: list[dict], natural_hist: np.ndarray | None, wrists: list[int], upper: list[int]) -> dict:
+    """Metrics over clips; each item holds positions, level (dB per frame) and onsets."""
+    acc_jerk = np.array([acceleration_and_jerk(i["positions"], upper) for i in items])
+    wrist_speeds = np.concatenate([speeds(i["positions"], wrists).ravel() for i in items])
+    speaking_speeds = np.concatenate(
+        [speeds(i["positions"], wrists)[talking(i["level"])[1 : len(i["positions"])]].ravel() for i in items]
+    )
+    couplings = [c for c in (coupling(i["level"], i["positions"], wrists) for i in items) if c is not None]
+    result = {
+        "acceleration_cm_s2": round(float(acc_jerk[:, 0].mean()), 2),
+        "jerk_cm_s3": round(float(acc_jerk[:, 1].mean()), 1),
+        "wrist_jerk_cm_s3": round(float(np.mean([wrist_jerk(i["positions"], wrists) for i in items])), 1),
+        "wrist_speed_mean_cm_s": round(float(wrist_speeds.mean()), 2),
+        "wrist_speed_speaking_cm_s": round(float(speaking_speeds.mean()), 2) if len(speaking_speeds) else None,
+        "frozen_longest_s": round(max(frozen_seconds(i["positions"], wrists, talking(i["level"])) for i in items), 2),
+        "beat_consistency": round(
+            float(np.mean([beat_consistency(motion_beats(i["positions"], upper), i["onsets"]) for i in items])), 4
+        ),
+        "coupling_matched": rounded(np.mean([c["matched"] for c in couplings]) if couplings else None, 4),
+        "coupling_mismatched": rounded(np.mean([c["mismatched"] for c in couplings]) if couplings else None, 4),
+        "coupling_gain": rounded(np.mean([c["gain"] for c in couplings]) if couplings else None, 4),
+    }
+    if natural_hist is not None:
+        result["hellinger_wrist_speed_vs_natural"] = round(hellinger(histogram(wrist_speeds), natural_hist), 4)
+    return result
+
+
+class Generator:
+    """A bundle's reference model turning recordings into joint positions."""
+
+    def __init__(self, bundle: Path, scratch: Path) -> None:
+        self.bundle, self.scratch = bundle, scratch
+        self.trained = Trained.load(bundle / "weights.pt")
+        skeleton = json.loads((bundle / "bundle.json").read_text())["skeleton"]
+        self.upper, self.wrists = joint_indices(skeleton, UPPER_BODY), joint_indices(skeleton, WRISTS)
+
+    def positions(self, wav: Path, words: Path | None) -> np.ndarray:
+        generation = generate(self.trained, speech_features(self.bundle, wav, words))
+        out = self.scratch / f"{wav.stem}.{'words' if words else 'audio'}.bvh"
+        write_bvh(self.bundle, generation.poses, out)
+        return recell.joint_positions(out)
+
+
+def recording(wav: Path, frames: int | None = None) -> dict:
+    samples, rate = librosa.load(wav, sr=None, mono=True)
+    frames = frames or int(len(samples) * FPS / rate)
+    onsets = librosa.onset.onset_detect(y=samples, sr=rate, units="time")
+    return {"level": level_db(samples, rate, frames), "onsets": onsets}
 
 
 def evaluate(bundle: Path, genea: Path, limit: int | None = None) -> dict:
-    description = json.loads((bundle / "bundle.json").read_text())
-    skeleton = description["skeleton"]
-    upper, wrists = joint_indices(skeleton, UPPER_BODY), joint_indices(skeleton, WRISTS)
-    trained = Trained.load(bundle / "weights.pt")
     clips = sorted((genea / "val" / "wav").glob("*.wav"))[:limit]
     if not clips:
         raise DataError(f"{genea / 'val' / 'wav'}: no held-out clips to evaluate on")
     modes = {"natural": None, "with_transcript": True, "audio_only": False}
-    collected = {mode: {"positions": [], "levels": [], "onsets": []} for mode in modes}
+    collected: dict[str, list[dict]] = {mode: [] for mode in modes}
     with tempfile.TemporaryDirectory() as scratch:
+        generator = Generator(bundle, Path(scratch))
         for wav in tqdm(clips, desc="evaluate", unit="clip"):
-            samples, rate = librosa.load(wav, sr=None, mono=True)
-            onsets = librosa.onset.onset_detect(y=samples, sr=rate, units="time")
+            natural = recell.joint_positions(genea / "val" / "bvh" / f"{wav.stem}.bvh")
+            audio = recording(wav, len(natural))
             for mode, transcript in modes.items():
                 if transcript is None:
-                    positions = recell.joint_positions(genea / "val" / "bvh" / f"{wav.stem}.bvh")
+                    positions = natural
                 else:
                     words = genea / "val" / "tsv" / f"{wav.stem}.tsv" if transcript else None
-                    generation = generate(trained, speech_features(bundle, wav, words))
-                    out = Path(scratch) / f"{wav.stem}.{mode}.bvh"
-                    write_bvh(bundle, generation.poses, out)
-                    positions = recell.joint_positions(out)
-                collected[mode]["positions"].append(positions)
-                collected[mode]["levels"].append(frame_rms(samples, rate, len(positions)))
-                collected[mode]["onsets"].append(onsets)
-    natural_hist = histogram(np.concatenate([speeds(p, wrists).ravel() for p in collected["natural"]["positions"]]))
-    results = {"clips": len(clips), "data": str(genea)}
-    for mode, values in collected.items():
-        positions, levels, onsets = values["positions"], values["levels"], values["onsets"]
-        acc_jerk = np.array([acceleration_and_jerk(p, upper) for p in positions])
-        wrist_speeds = np.concatenate([speeds(p, wrists).ravel() for p in positions])
-        shifted = levels[1:] + levels[:1]  # clip i's motion against clip i+1's audio
-        results[mode] = {
-            "acceleration_cm_s2": round(float(acc_jerk[:, 0].mean()), 2),
-            "jerk_cm_s3": round(float(acc_jerk[:, 1].mean()), 1),
-            "wrist_speed_mean_cm_s": round(float(wrist_speeds.mean()), 2),
-            "hellinger_wrist_speed_vs_natural": round(hellinger(histogram(wrist_speeds), natural_hist), 4),
-            "beat_consistency": round(
-                float(
-                    np.mean(
-                        [beat_consistency(motion_beats(p, upper), o) for p, o in zip(positions, onsets, strict=True)]
-                    )
-                ),
-                4,
-            ),
-            "coupling_matched": round(
-                float(np.mean([coupling(p, wrists, lv) for p, lv in zip(positions, levels, strict=True)])), 4
-            ),
-            "coupling_mismatched": round(
-                float(np.mean([coupling(p, wrists, lv) for p, lv in zip(positions, shifted, strict=True)])), 4
-            ),
-        }
+                    positions = generator.positions(wav, words)
+                collected[mode].append({"positions": positions, **audio})
+    natural_hist = histogram(
+        np.concatenate([speeds(i["positions"], generator.wrists).ravel() for i in collected["natural"]])
+    )
+    results: dict = {"clips": len(clips), "data": str(genea)}
+    for mode, items in collected.items():
+        results[mode] = summary(items, natural_hist, generator.wrists, generator.upper)
+    return results
+
+
+def transcript_of(wav: Path) -> Path | None:
+    for suffix in (".TextGrid", ".tsv"):
+        if wav.with_suffix(suffix).is_file():
+            return wav.with_suffix(suffix)
+    return None
+
+
+def evaluate_speech(bundle: Path, folder: Path) -> dict:
+    """Motion statistics of a bundle on recordings without motion, per file and over all."""
+    wavs = sorted(folder.glob("*.wav"))
+    if not wavs:
+        raise DataError(f"{folder}: no .wav recordings")
+    modes = {"audio_only": [], "with_transcript": []}
+    results: dict = {"data": str(folder), "recordings": {}}
+    with tempfile.TemporaryDirectory() as scratch:
+        generator = Generator(bundle, Path(scratch))
+        for wav in tqdm(wavs, desc="evaluate", unit="recording"):
+            audio = recording(wav)
+            words = transcript_of(wav)
+            per_file = {"seconds": round(len(audio["level"]) / FPS, 2), "transcript": words.name if words else None}
+            for mode, transcript in (("audio_only", None), ("with_transcript", words)):
+                if mode == "with_transcript" and transcript is None:
+                    continue
+                item = {"positions": generator.positions(wav, transcript), **audio}
+                modes[mode].append(item)
+                per_file[mode] = summary([item], None, generator.wrists, generator.upper)
+            results["recordings"][wav.name] = per_file
+    for mode, items in modes.items():
+        results[mode] = summary(items, None, generator.wrists, generator.upper) if items else None
     return results
 
 
@@ -168,15 +302,22 @@ def main(argv: list[str] | None = None) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("--bundle", type=Path, required=True)
-    parser.add_argument("--data", type=Path, required=True, help="GENEA-layout folder whose val/ clips to use")
-    parser.add_argument("--limit", type=int, help="evaluate on the first N held-out clips only")
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--data", type=Path, help="GENEA-layout folder whose val/ clips to use")
+    source.add_argument("--speech", type=Path, help="folder of speech recordings without motion")
+    parser.add_argument("--limit", type=int, help="with --data: evaluate on the first N held-out clips only")
+    parser.add_argument("--out", type=Path, help="JSON file to write (--data: default DIR/metrics.json)")
     args = parser.parse_args(argv)
     try:
-        metrics = evaluate(args.bundle, args.data, args.limit)
+        metrics = (
+            evaluate(args.bundle, args.data, args.limit) if args.data else evaluate_speech(args.bundle, args.speech)
+        )
     except (DataError, recell.RecellError) as error:
         sys.exit(f"error: {error}")
-    (args.bundle / "metrics.json").write_text(json.dumps(metrics, indent=2) + "\n")
-    print(json.dumps(metrics, indent=2))
+    out = args.out or (args.bundle / "metrics.json" if args.data else None)
+    if out:
+        out.write_text(json.dumps(metrics, indent=2) + "\n")
+    print(json.dumps({k: v for k, v in metrics.items() if k != "recordings"}, indent=2))
 
 
 if __name__ == "__main__":

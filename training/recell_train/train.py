@@ -11,6 +11,7 @@ and, when both models are trained, weights.pt for `recell_train.export`.
 from __future__ import annotations
 
 import argparse
+import copy
 import dataclasses
 import json
 import platform
@@ -47,8 +48,11 @@ class TrainConfig:
     feedback_probability: float = 0.5
     no_transcript_share: float = 0.3  # sub-sequences trained with the text columns and the flag zeroed
     difference_loss_weight: float = 0.6
+    feedback_noise: float = 0.0  # std of Gaussian noise on the fed-back latent while training
     learning_rate: float = 1e-3
     threads: int = 2
+    selection_frames: int = 300  # frames of each held-out clip run freely after every epoch
+    selection_motion_ratio: float = 0.7  # the kept epoch moves at least this much of the ground truth
 
     @classmethod
     def load(cls, path: Path) -> TrainConfig:
@@ -92,6 +96,8 @@ class Run:
         self.ae_optimizer = torch.optim.Adam(self.ae.parameters(), lr=config.learning_rate)
         self.recell_optimizer = torch.optim.Adam(self.recell.parameters(), lr=config.learning_rate)
         self.stage, self.epoch = "ae", 0
+        self.best_ae: dict | None = None  # the auto-encoder epoch of lowest validation loss, with its weights
+        self.best: dict | None = None  # the epoch kept by the free-running check, with its ReCell weights
         self.started = time.time()
         self.seconds_before = 0.0
 
@@ -109,6 +115,8 @@ class Run:
             "recell": self.recell.state_dict(),
             "ae_optimizer": self.ae_optimizer.state_dict(),
             "recell_optimizer": self.recell_optimizer.state_dict(),
+            "best_ae": self.best_ae,
+            "best": self.best,
             "torch_rng": torch.get_rng_state(),
             "numpy_rng": self.rng.bit_generator.state,
             "seconds": self.seconds_before + time.time() - self.started,
@@ -131,6 +139,7 @@ class Run:
         torch.set_rng_state(state["torch_rng"])
         self.rng.bit_generator.state = state["numpy_rng"]
         self.stage, self.epoch, self.seconds_before = state["stage"], state["epoch"], state["seconds"]
+        self.best_ae, self.best = state.get("best_ae"), state.get("best")  # absent before selection existed
         print(f"resuming {self.out} at {self.stage} epoch {self.epoch}", flush=True)
 
     def log(self, **record) -> None:
@@ -166,10 +175,15 @@ class Run:
                 bar.set_postfix(loss=f"{total / batches:.5f}")
             val_loss = self.ae_validation(val)
             self.epoch += 1
+            if val_loss is not None and (self.best_ae is None or val_loss < self.best_ae["val_loss"]):
+                self.best_ae = {"epoch": self.epoch, "val_loss": val_loss, "ae": copy.deepcopy(self.ae.state_dict())}
             self.log(stage="ae", epoch=self.epoch, train_loss=total / batches, val_loss=val_loss)
-            print(f"auto-encoder epoch {self.epoch}: train {total / batches:.5f} val {val_loss:.5f}", flush=True)
+            print(f"auto-encoder epoch {self.epoch}: train {total / batches:.5f} val {val_loss}", flush=True)
             self.save_checkpoint()
         if self.stage == "ae":
+            # Its validation loss jumps about from epoch to epoch; ReCell learns the latents of the best one.
+            if self.best_ae is not None:
+                self.ae.load_state_dict(self.best_ae["ae"])
             self.stage, self.epoch = "recell", 0
             self.save_checkpoint()
 
@@ -216,16 +230,19 @@ class Run:
     def rollout(self, x, target, previous, training: bool) -> torch.Tensor:
         """Predicted latents of a batch of sub-sequences, fed back step by step."""
         config = self.config
+        steps = x.shape[1] - PAST - FUTURE
         zeroing = training and self.epoch < config.zeroing_epochs
-        centres = self.recell.centres(self.recell.encoder(x), config.sequence)
+        centres = self.recell.centres(self.recell.encoder(x), steps)
         fed = torch.zeros_like(previous) if zeroing else previous
         predictions = []
-        for k in range(config.sequence):
+        for k in range(steps):
             z = self.recell.step(centres[:, k], fed)
             predictions.append(z)
             if training:
                 swap = (torch.rand(len(z)) < config.feedback_probability)[:, None]
                 fed = torch.where(swap, torch.zeros_like(z) if zeroing else target[:, k], z)
+                if config.feedback_noise:
+                    fed = fed + config.feedback_noise * torch.randn_like(fed)
             else:
                 fed = z
         return torch.stack(predictions, dim=1)
@@ -257,9 +274,11 @@ class Run:
                 total, batches = total + loss.item(), batches + 1
                 bar.set_postfix(loss=f"{total / batches:.5f}")
             val_loss = self.recell_validation(val_features, val_latents, val_starts)
+            check = self.free_running_check(val_features, val_latents)
             self.epoch += 1
-            self.log(stage="recell", epoch=self.epoch, train_loss=total / batches, val_loss=val_loss)
-            print(f"recell epoch {self.epoch}: train {total / batches:.5f} val {val_loss}", flush=True)
+            self.keep_if_best(check)
+            self.log(stage="recell", epoch=self.epoch, train_loss=total / batches, val_loss=val_loss, **(check or {}))
+            print(f"recell epoch {self.epoch}: train {total / batches:.5f} val {val_loss} {check or ''}", flush=True)
             self.save_checkpoint()
         self.stage = "done"
         self.save_checkpoint()
@@ -275,6 +294,40 @@ class Run:
             losses.append(float(self.loss(self.rollout(x, target, previous, training=False), target)) * len(chunk))
         return sum(losses) / len(starts)
 
+    @torch.no_grad()
+    def free_running_check(self, features, latents) -> dict | None:
+        """The held-out clips run freely from a zero start for `selection_frames` frames: the
+        latent MSE against the ground truth, and how much the decoded poses move (mean absolute
+        frame difference) relative to the ground truth's decoded latents."""
+        frames = self.config.selection_frames
+        chosen = [i for i, z in enumerate(latents) if len(z) >= frames]
+        if not chosen:
+            return None
+        self.recell.eval()
+        self.ae.eval()
+        x = torch.stack([features[i][: frames + PAST + FUTURE] for i in chosen])
+        target = torch.stack([latents[i][:frames] for i in chosen])
+        predicted = self.rollout(x, target, torch.zeros(len(chosen), self.config.latent), training=False)
+
+        def motion(z: torch.Tensor) -> torch.Tensor:
+            return self.ae.decode(z)[:, :, 1].diff(dim=1).abs().mean()
+
+        return {
+            "free_mse": float(nn.functional.mse_loss(predicted, target)),
+            "motion_ratio": float(motion(predicted) / motion(target)),
+        }
+
+    def keep_if_best(self, check: dict | None) -> None:
+        """Keeps the epoch with the lowest free-running MSE among those that move at least
+        `selection_motion_ratio` as much as the ground truth; while none does, the one that
+        moves most. The squared loss alone favours the still, average pose."""
+        if check is None:
+            return
+        moves = check["motion_ratio"] >= self.config.selection_motion_ratio
+        key = (moves, -check["free_mse"] if moves else check["motion_ratio"])
+        if self.best is None or key > tuple(self.best["key"]):
+            self.best = {"epoch": self.epoch, "key": key, **check, "recell": copy.deepcopy(self.recell.state_dict())}
+
     # ---- result ----
 
     def save_weights(self) -> Path:
@@ -283,7 +336,7 @@ class Run:
             "format": WEIGHTS_FORMAT,
             "config": dataclasses.asdict(self.config),
             "ae": self.ae.state_dict(),
-            "recell": self.recell.state_dict(),
+            "recell": self.best["recell"] if self.best else self.recell.state_dict(),
             "codec": self.codec.to_json(),
             "mfcc_mean": self.mfcc_mean.tolist(),
             "mfcc_std": self.mfcc_std.tolist(),
@@ -298,6 +351,10 @@ class Run:
                 "training_seconds": round(self.seconds_before + time.time() - self.started, 1),
                 "machine": f"{cpu_name()}, {torch.get_num_threads()} threads",
                 "torch": torch.__version__,
+                "selected_epoch": {k: v for k, v in self.best.items() if k in ("epoch", "free_mse", "motion_ratio")}
+                if self.best
+                else None,
+                "selected_ae_epoch": self.best_ae["epoch"] if self.best_ae else None,
             },
         }
         path = self.out / "weights.pt"

@@ -48,6 +48,21 @@ def test_training_logs_every_epoch_and_plots(run):
     assert json.loads((run / "config.json").read_text())["recell_epochs"] == 2
 
 
+def test_training_keeps_the_epoch_the_free_running_check_chose(run):
+    """Each ReCell epoch is run freely on the held-out clips; the weights kept are those of the
+    lowest free-running MSE among the epochs that move enough, else of the one that moves most."""
+    records = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
+    checked = [r for r in records if r["stage"] == "recell"]
+    assert all(r["free_mse"] > 0 and r["motion_ratio"] > 0 for r in checked)
+    least = json.loads((run / "config.json").read_text())["selection_motion_ratio"]
+    moving = [r for r in checked if r["motion_ratio"] >= least]
+    expected = min(moving, key=lambda r: r["free_mse"]) if moving else max(checked, key=lambda r: r["motion_ratio"])
+    provenance = Trained.load(run / "weights.pt").weights["provenance"]
+    assert provenance["selected_epoch"]["epoch"] == expected["epoch"]
+    ae_losses = [r["val_loss"] for r in records if r["stage"] == "ae"]
+    assert provenance["selected_ae_epoch"] == 1 + int(np.argmin(ae_losses))
+
+
 def test_training_is_deterministic(tiny_corpus, run, tmp_path):
     train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", *TINY])
     first, second = Trained.load(run / "weights.pt"), Trained.load(tmp_path / "weights.pt")

@@ -1,16 +1,20 @@
 """The synthetic corpus: TTS word timings, the GENEA layout that `recell dataset`
-reads, determinism, and motion that is continuous, planted and follows the speech."""
+reads, determinism, and motion that is continuous, planted, conversational in
+magnitude, coupled to the speech and determined by it."""
 
 from __future__ import annotations
 
 import json
+import tempfile
 from pathlib import Path
 
 import numpy as np
 import pytest
 
 from recell_train import recell
-from recell_train.synth.corpus import ClipPlan, make_clip
+from recell_train.diagnose import current_animate, study_generator
+from recell_train.evaluate import WRISTS, coupling, speeds
+from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, level_db, make_clip
 from recell_train.synth.motion import FPS, Skeleton
 from recell_train.synth.tts import ESPEAK_VOICES, Synthesizer, Voice
 
@@ -83,18 +87,49 @@ def test_motion_is_continuous_and_feet_stay_planted(clip, positions, skeleton_pa
         assert np.ptp(path, axis=0).max() < 3.0, f"{foot} slides"
 
 
-def test_motion_follows_the_speech(clip, positions, skeleton_path):
-    """The hands move much more while the speaker talks than a second or more away from their words."""
-    speaking = np.zeros(len(positions), bool)
-    near_speech = np.zeros(len(positions), bool)
+def speaker_frames(clip, frames: int, margin: float) -> np.ndarray:
+    """Frames within `margin` seconds of one of the speaker's words."""
+    mask = np.zeros(frames, bool)
     for word in clip.words:
-        speaking[int(word.start * FPS) : int(word.end * FPS) + 1] = True
-        near_speech[max(0, int((word.start - 1.0) * FPS)) : int((word.end + 1.0) * FPS) + 1] = True
-    hands = [joint(skeleton_path, n) for n in ("b_l_wrist", "b_r_wrist")]
-    speed = np.linalg.norm(np.diff(positions[:, hands], axis=0), axis=2).sum(axis=1) * FPS
-    far = ~near_speech[1:]
+        mask[max(0, int((word.start - margin) * FPS)) : int((word.end + margin) * FPS) + 1] = True
+    return mask
+
+
+def test_motion_is_conversational_in_magnitude(clip, positions, skeleton_path):
+    """While the speaker talks the wrists move at 25-60 cm/s and are rarely still; while they
+    listen or nobody talks, at most about 10 cm/s."""
+    speed = speeds(positions, [joint(skeleton_path, n) for n in WRISTS])  # step t -> t + 1
+    speaking = speaker_frames(clip, len(positions), 0.0)[1:]
+    far = ~speaker_frames(clip, len(positions), 1.0)[1:]
     assert speaking.any() and far.any()
-    assert speed[speaking[1:]].mean() > 3.0 * speed[far].mean()
+    assert 25.0 <= speed[speaking].mean() <= 60.0
+    assert (speed[speaking].max(axis=1) > 5.0).mean() > 0.75, "the hands move in most speaking frames"
+    assert speed[far].mean() <= 10.0
+
+
+def test_ground_truth_couples_motion_to_speech(skeleton_path):
+    """Hand speed follows the loudness of the mix (partner and noise included) as natural motion
+    does: the coupling gain of `evaluate`, averaged over clips, is at least 0.35."""
+    skeleton = Skeleton.load(skeleton_path)
+    synth, plan = Synthesizer(), ClipPlan(clip_seconds=(40.0, 50.0))
+    wrists = [joint(skeleton_path, n) for n in WRISTS]
+    gains = []
+    for seed in range(4):
+        clip = make_clip(np.random.default_rng([31, seed]), synth, skeleton, plan)
+        with tempfile.TemporaryDirectory() as scratch:
+            recell.write_bvh(clip.channels, skeleton_path, Path(scratch) / "clip.bvh")
+            positions = recell.joint_positions(Path(scratch) / "clip.bvh")
+        gains.append(coupling(level_db(clip.audio, SAMPLE_RATE, len(positions)), positions, wrists)["gain"])
+    assert np.mean(gains) >= 0.35, gains
+
+
+def test_choices_follow_the_speech(skeleton_path):
+    """Motion drawn twice for the same speech differs little: the speech determines most of where
+    the wrists go, and the mean of the draws (what a squared loss learns) still moves."""
+    skeleton = Skeleton.load(skeleton_path)
+    study = study_generator(1, 3, 5, current_animate(skeleton), skeleton_path)
+    assert study["determined_share"] > 0.7, study
+    assert study["wrist_speed_mean_of_draws_cm_s"] > 0.8 * study["wrist_speed_one_draw_cm_s"], study
 
 
 def test_every_listed_espeak_voice_exists():

@@ -16,7 +16,8 @@ from math import gcd
 import numpy as np
 from scipy.signal import butter, resample_poly, sosfiltfilt
 
-from .motion import FPS, Skeleton, SpokenWord, animate
+from .motion import FPS, Skeleton, animate
+from .prosody import SpokenWord
 from .sentences import SentenceMaker
 from .tts import ESPEAK_VOICES, FESTIVAL_VOICES, FLITE_VOICES, Synthesizer, Voice
 
@@ -90,13 +91,33 @@ def frame_rms(samples: np.ndarray, rate: int, frames: int) -> np.ndarray:
     return np.sqrt(np.mean(padded.reshape(frames, hop) ** 2, axis=1) + 1e-12)
 
 
-def loudness_per_frame(track: np.ndarray, frames: int) -> np.ndarray:
-    """0 (silent) to 1 (loud) per motion frame, from the speaker's own track."""
-    db = 20 * np.log10(frame_rms(track, SAMPLE_RATE, frames))
-    return np.clip((db + 45.0) / 30.0, 0.0, 1.0)
+def level_db(samples: np.ndarray, rate: int, frames: int) -> np.ndarray:
+    """Loudness per motion frame in dB (RMS of the frame's samples)."""
+    return 20 * np.log10(frame_rms(samples, rate, frames))
+
+
+@dataclass
+class Conversation:
+    """A clip's speech: the mixed audio, the loudness of the speaker's own track and who said what."""
+
+    audio: np.ndarray  # float32 at SAMPLE_RATE
+    speaker_level_db: np.ndarray  # per motion frame
+    speaker_words: list[SpokenWord]
+    partner_words: list[SpokenWord]
+    info: dict
+
+    @property
+    def frames(self) -> int:
+        return len(self.speaker_level_db)
 
 
 def make_clip(rng: np.random.Generator, synth: Synthesizer, skeleton: Skeleton, plan: ClipPlan) -> Clip:
+    talk = converse(rng, synth, plan)
+    channels = animate(skeleton, talk.frames, talk.speaker_words, talk.speaker_level_db, talk.partner_words, rng)
+    return Clip(talk.audio, talk.speaker_words, channels, talk.info)
+
+
+def converse(rng: np.random.Generator, synth: Synthesizer, plan: ClipPlan) -> Conversation:
     sentences = SentenceMaker(rng)
     speaker = draw_voice(rng)
     partner = draw_voice(rng, unlike=speaker) if rng.random() < plan.partner_share else None
@@ -110,7 +131,7 @@ def make_clip(rng: np.random.Generator, synth: Synthesizer, skeleton: Skeleton, 
         voice = speaker if speaker_turn else partner
         for _ in range(rng.integers(1, 4 if speaker_turn else 3)):
             utterance = synth.speak(sentences.sentence(), voice)
-            gain = 10 ** (rng.uniform(-6.0, 3.0) / 20) if speaker_turn else 10 ** (rng.uniform(-14.0, -4.0) / 20)
+            gain = 10 ** (rng.uniform(-6.0, 3.0) / 20) if speaker_turn else 10 ** (rng.uniform(-24.0, -14.0) / 20)
             placed.append((t, gain * to_rate(utterance.samples, utterance.sample_rate), speaker_turn))
             spoken = [SpokenWord(w.text, t + w.start, t + w.end) for w in utterance.words]
             (speaker_words if speaker_turn else partner_words).extend(spoken)
@@ -142,7 +163,7 @@ def make_clip(rng: np.random.Generator, synth: Synthesizer, skeleton: Skeleton, 
         own *= 0.99 / peak
 
     frames = int(seconds * FPS)
-    channels = animate(skeleton, frames, speaker_words, loudness_per_frame(own, frames), partner_words, rng)
     info["speaker_speech_seconds"] = round(sum(w.end - w.start for w in speaker_words), 2)
     info["partner_speech_seconds"] = round(sum(w.end - w.start for w in partner_words), 2)
-    return Clip(mix.astype(np.float32), speaker_words, channels, info)
+    own_level = level_db(own, SAMPLE_RATE, frames)
+    return Conversation(mix.astype(np.float32), own_level, speaker_words, partner_words, info)

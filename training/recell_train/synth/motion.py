@@ -1,13 +1,15 @@
 """Procedural conversational motion on the GENEA 2022 skeleton.
 
-The motion follows the speech it is made for. While the speaker talks: gesture
-units over phrases (preparation into a gesture space, beat strokes timed to the
-onsets of stressed words, retraction to rest at the end of the phrase), one- or
-two-handed with varied hand shapes, amplitude following the loudness of the
-speech; head nods on stressed words and tilts per phrase; a forward torso
-lean. Always: breathing, weight shift and slow sway, feet planted. While the
-partner talks or nobody does: a relaxed rest pose with small listener
-movement and back-channel nods.
+The motion follows the speech it is made for, as `prosody` hears it. While the
+speaker talks: a gesture unit per phrase (preparation into a gesture space,
+beat strokes on the prominent syllables, a hold and a retraction at the
+pause), whose hands, space and hand shape follow how loud the phrase is
+spoken, and whose arm follows the loudness envelope in between strokes; head
+nods on the syllable peaks and tilts per phrase; a forward torso lean. Always:
+breathing, weight shift and slow sway, feet planted. While the partner talks or
+nobody does: a relaxed rest pose with small listener movement and nods when
+the partner's phrases end. Random draws are the speaker's habits, made once a
+clip (`Style`); the preferred hand shows in the rest pose.
 
 Angles are intrinsic ZXY Euler degrees as in the BVH channels; every layer is
 built from smooth curves (minimum-jerk transitions, smooth noise, smooth
@@ -19,65 +21,16 @@ a given random generator.
 from __future__ import annotations
 
 import json
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy.ndimage import gaussian_filter1d
 
+from .prosody import Phrase, SpokenWord, analyse, level_to_unit, phrases_of, speaking_mask
+
 FPS = 30
 Z, X, Y = 0, 1, 2  # rotation channel order of every GENEA joint
-
-FUNCTION_WORDS = {
-    "a",
-    "an",
-    "the",
-    "and",
-    "but",
-    "or",
-    "so",
-    "to",
-    "of",
-    "in",
-    "on",
-    "at",
-    "for",
-    "with",
-    "is",
-    "was",
-    "it",
-    "i",
-    "you",
-    "we",
-    "he",
-    "she",
-    "they",
-    "my",
-    "our",
-    "his",
-    "her",
-    "that",
-    "this",
-    "do",
-    "did",
-    "be",
-    "if",
-    "as",
-    "by",
-    "from",
-    "up",
-    "all",
-    "me",
-    "us",
-    "them",
-    "then",
-    "when",
-    "have",
-    "has",
-    "had",
-    "not",
-    "no",
-}
 
 
 @dataclass(frozen=True)
@@ -103,38 +56,32 @@ class Skeleton:
         return self.names.index(name)
 
 
-@dataclass(frozen=True)
-class SpokenWord:
-    text: str
-    start: float
-    end: float
-
-
 @dataclass
 class Style:
-    """Who is moving: drawn once per clip."""
+    """Who is moving: the speaker's habits, drawn once per clip. What they do with a
+    phrase follows from the phrase itself (`prosody.analyse`)."""
 
-    gesture_rate: float  # share of phrases that get a gesture unit
     amplitude: float
-    preferred_hand: str  # "left" or "right"
-    two_handed: float  # share of two-handed units
+    preferred_hand: str  # "left" or "right": one-handed gestures use it
+    two_hand_emphasis: float  # phrases spoken at least this emphatically take both hands
     rest_arm_drop: float  # degrees the arms hang from horizontal
     rest_elbow: float
     lean: float  # forward torso lean while speaking, degrees
     head_activity: float
+    tilt_side: float  # +1 or -1: which way the head tilts into a phrase
     sway: float
 
     @classmethod
     def draw(cls, rng: np.random.Generator) -> Style:
         return cls(
-            gesture_rate=rng.uniform(0.55, 0.95),
-            amplitude=rng.uniform(0.7, 1.3),
+            amplitude=rng.uniform(0.85, 1.15),
             preferred_hand="right" if rng.random() < 0.7 else "left",
-            two_handed=rng.uniform(0.15, 0.45),
+            two_hand_emphasis=rng.uniform(0.55, 0.75),
             rest_arm_drop=rng.uniform(68.0, 78.0),
-            rest_elbow=rng.uniform(10.0, 25.0),
+            rest_elbow=rng.uniform(10.0, 20.0),
             lean=rng.uniform(1.0, 4.0),
-            head_activity=rng.uniform(0.6, 1.3),
+            head_activity=rng.uniform(0.8, 1.2),
+            tilt_side=1.0 if rng.random() < 0.5 else -1.0,
             sway=rng.uniform(0.5, 1.5),
         )
 
@@ -196,47 +143,58 @@ def pulse(frame_times: np.ndarray, onset: float, rise: float, fall: float) -> np
     return np.where(t < rise, up, down)
 
 
-@dataclass
-class Phrase:
-    words: list[SpokenWord]
-    start: float = field(init=False)
-    end: float = field(init=False)
-
-    def __post_init__(self) -> None:
-        self.start, self.end = self.words[0].start, self.words[-1].end
+ARRIVAL_SPEED = 120.0  # degrees a second, on average, of preparations and retractions
+HOLD_SECONDS = 0.3  # a gesture is held this long past its phrase's last word
+RETRACT_GAP = 0.9  # seconds: a shorter pause to the next unit keeps the hands up
+STROKE = np.array([-6.0, -4.0, 0.0, -20.0, 15.0])  # a beat in the five arm deltas of `gesture_pose`
+MIN_UNIT_SECONDS = 0.4  # shorter phrases get a nod, not a gesture
 
 
-def phrases_of(words: list[SpokenWord], gap: float = 0.22, longest: float = 3.0) -> list[Phrase]:
-    """Words grouped where the speaker pauses, and long runs cut into pieces."""
-    groups: list[list[SpokenWord]] = []
-    for word in sorted(words, key=lambda w: w.start):
-        if groups and word.start - groups[-1][-1].end < gap and word.end - groups[-1][0].start < longest:
-            groups[-1].append(word)
-        else:
-            groups.append([word])
-    return [Phrase(g) for g in groups]
-
-
-def transition_seconds(start: np.ndarray, end: np.ndarray, rng: np.random.Generator) -> float:
-    """How long a preparation or retraction takes: joints travel at about 100-140 degrees a
-    second on average (a minimum-jerk peak of 1.9 times that), never faster than 0.45 s."""
+def transition_seconds(start: np.ndarray, end: np.ndarray) -> float:
+    """How long a preparation or retraction takes: joints travel at ARRIVAL_SPEED on average
+    (a minimum-jerk peak of 1.9 times that), never faster than 0.45 s."""
     degrees = float(np.max(np.abs(end[:5] - start[:5])))
-    return max(0.45, degrees / rng.uniform(100.0, 140.0))
-
-
-def is_stressed(word: SpokenWord) -> bool:
-    text = word.text.lower().strip(".,!?'")
-    return len(text) >= 4 and text not in FUNCTION_WORDS
+    return max(0.45, degrees / ARRIVAL_SPEED)
 
 
 HAND_SHAPES = {
     # finger curl relative to the relaxed rest hand: (index, middle, ring, pinky, thumb)
-    "open": (0.25, 0.25, 0.3, 0.35, 0.6),
     "relaxed": (1.0, 1.0, 1.0, 1.0, 1.0),
-    "point": (0.05, 1.9, 2.0, 2.0, 1.4),
     "cupped": (1.5, 1.5, 1.5, 1.5, 1.2),
+    "open": (0.25, 0.25, 0.3, 0.35, 0.6),
+    "point": (0.05, 1.9, 2.0, 2.0, 1.4),
 }
 FINGERS = ["index", "middle", "ring", "pinky", "thumb"]
+
+
+def hand_shape(emphasis: float) -> str:
+    """Quiet phrases keep the hand relaxed; the louder, the more open, and pointing at the loudest."""
+    return list(HAND_SHAPES)[min(3, int(emphasis * 3.6))]
+
+
+def gesture_pose(phrase: Phrase, amplitude: float) -> np.ndarray:
+    """Where a phrase's gesture goes, in anatomical terms: (raise the arm sideways, swing it
+    forward, turn the palm up, bend the elbow, drop the hand), degrees from rest. The more
+    emphatic the phrase, the higher, further forward and more open; long phrases reach further."""
+    e, length = phrase.emphasis, min(phrase.seconds, 3.0) / 3.0
+    return np.array(
+        [
+            (4.0 + 16.0 * e) * amplitude,
+            (12.0 + 20.0 * e + 8.0 * length) * amplitude,
+            -10.0 + 30.0 * e,
+            (60.0 + 35.0 * e) * min(amplitude, 1.1),
+            15.0 - 20.0 * e,
+        ]
+    )
+
+
+@dataclass
+class Unit:
+    """A phrase's gesture: the phrase, its arm pose and its hand shape."""
+
+    phrase: Phrase
+    pose: np.ndarray
+    shape: str
 
 
 class Animator:
@@ -255,11 +213,14 @@ class Animator:
     # ---- layers ----
 
     def rest_pose(self) -> None:
+        """Arms hanging relaxed; the preferred arm a little more bent, so a model that sees the
+        pose can tell which hand this speaker gestures with."""
         s = self.style
         for side, sign in [("l", -1.0), ("r", 1.0)]:
+            preferred = s.preferred_hand[0] == side
             self.add(f"b_{side}_arm", Z, np.full(self.frames, sign * s.rest_arm_drop))
             self.add(f"b_{side}_arm", Y, np.full(self.frames, sign * 8.0))
-            self.add(f"b_{side}_forearm", Y, np.full(self.frames, sign * s.rest_elbow))
+            self.add(f"b_{side}_forearm", Y, np.full(self.frames, sign * (s.rest_elbow + (12.0 if preferred else 0.0))))
             self.add(f"b_{side}_arm_twist", X, np.full(self.frames, sign * -10.0))
 
     def breathing(self) -> None:
@@ -291,94 +252,78 @@ class Animator:
         self.add("b_spine2", X, 0.5 * lean)
         self.add("b_neck0", X, -0.3 * lean)
 
-    def head(self, phrases: list[Phrase], loudness: np.ndarray, partner_words: list[SpokenWord]) -> None:
+    def head(self, phrases: list[Phrase], partner_words: list[SpokenWord]) -> None:
+        """Nods on the syllable peaks, a tilt into each phrase, small drift, and while the
+        partner talks a nod or two where their phrases end."""
         a = self.style.head_activity
         drift = smooth_noise(self.rng, self.frames, 2.5, dims=3)
         nod = np.zeros(self.frames)
         tilt = np.zeros(self.frames)
         for phrase in phrases:
-            for word in phrase.words:
-                if is_stressed(word) and self.rng.random() < 0.55:
-                    strength = self.rng.uniform(3.0, 7.0) * (0.6 + 0.6 * loudness[self._frame(word.start)])
-                    nod += strength * pulse(self.times, word.start - 0.05, 0.15, 0.35)
-            tilt_target = self.rng.uniform(-5.0, 5.0)
-            tilt += tilt_target * pulse(self.times, phrase.start - 0.2, 0.5, max(phrase.end - phrase.start, 0.3) + 0.6)
-        for word in partner_words:
-            if self.rng.random() < 0.12:
-                for k in range(self.rng.integers(1, 3)):
-                    nod += self.rng.uniform(2.0, 5.0) * pulse(self.times, word.end + 0.1 + 0.45 * k, 0.22, 0.3)
+            for peak in phrase.peaks:
+                nod += (2.0 + 4.0 * peak.strength) * pulse(self.times, peak.frame / FPS - 0.1, 0.15, 0.35)
+            tilt += (
+                self.style.tilt_side
+                * (2.0 + 4.0 * phrase.emphasis)
+                * pulse(self.times, phrase.start - 0.2, 0.5, max(phrase.seconds, 0.3) + 0.6)
+            )
+        for phrase in phrases_of(partner_words, gap=0.5):
+            for k in range(2 if phrase.seconds > 1.5 else 1):
+                nod += 3.0 * pulse(self.times, phrase.end + 0.15 + 0.45 * k, 0.22, 0.3)
         self.add("b_head", X, a * (nod + 1.5 * drift[:, 0]))
         self.add("b_neck0", X, a * 0.4 * nod)
         self.add("b_head", Z, a * (tilt + 1.5 * drift[:, 1]))
         self.add("b_head", Y, a * 5.0 * drift[:, 2])
         self.add("b_neck0", Y, a * 2.0 * drift[:, 2])
 
-    def gestures(self, phrases: list[Phrase], loudness: np.ndarray) -> None:
-        units = [p for p in phrases if self.rng.random() < self.style.gesture_rate and p.end - p.start > 0.25]
-        sides = {"l": [], "r": []}  # per side: list of (start, end, pose, hand shape)
-        for unit in units:
-            if self.rng.random() < self.style.two_handed:
-                hands = ["l", "r"]
-            else:
-                preferred = self.style.preferred_hand[0]
-                hands = [preferred if self.rng.random() < 0.75 else ("l" if preferred == "r" else "r")]
-            pose = self._gesture_pose()
-            shape = list(HAND_SHAPES)[self.rng.choice(len(HAND_SHAPES), p=[0.35, 0.3, 0.15, 0.2])]
-            for side in hands:
-                sides[side].append((unit, pose, shape))
+    def gestures(self, phrases: list[Phrase], level_db: np.ndarray) -> None:
+        """A unit for every phrase long enough to carry one: both hands when it is spoken
+        emphatically (or is long), else the preferred hand."""
+        sides: dict[str, list[Unit]] = {"l": [], "r": []}
+        for phrase in phrases:
+            if phrase.seconds < MIN_UNIT_SECONDS or not phrase.peaks:
+                continue
+            unit = Unit(phrase, gesture_pose(phrase, self.style.amplitude), hand_shape(phrase.emphasis))
+            both = phrase.emphasis >= self.style.two_hand_emphasis or phrase.seconds > 2.4
+            for side in ["l", "r"] if both else [self.style.preferred_hand[0]]:
+                sides[side].append(unit)
+        envelope = level_to_unit(gaussian_filter1d(level_db, 4.0))
         for side, sign in [("l", -1.0), ("r", 1.0)]:
-            self._arm(side, sign, sides[side], loudness)
+            self._arm(side, sign, sides[side], envelope)
 
-    def _gesture_pose(self) -> np.ndarray:
-        """Deltas from rest in anatomical terms: (raise the arm sideways, swing it forward, turn
-        the palm, bend the elbow, drop the hand), in degrees; `_arm` maps them to channels."""
-        s = self.style
-        return np.array(
-            [
-                self.rng.uniform(3.0, 22.0) * s.amplitude,
-                self.rng.uniform(8.0, 35.0) * s.amplitude,
-                self.rng.uniform(-15.0, 25.0),
-                self.rng.uniform(55.0, 100.0) * min(s.amplitude, 1.1),
-                self.rng.uniform(-10.0, 20.0),
-            ]
-        )
+    def _arm(self, side: str, sign: float, units: list[Unit], envelope: np.ndarray) -> None:
+        """One arm and its hand: keyframes for the gesture units, beat strokes on their
+        syllable peaks, and between strokes the arm rising and falling with the loudness.
 
-    def _arm(self, side: str, sign: float, units: list, loudness: np.ndarray) -> None:
-        """One arm and its hand: keyframes for the gesture units plus beat strokes.
-
-        Knot values are the five arm deltas of `_gesture_pose` followed by the five finger
-        curls (1 = the relaxed rest hand), so arm and hand move together.
+        Knot values are the five arm deltas of `gesture_pose`, the five finger curls (1 = the
+        relaxed rest hand) and how engaged the arm is (0 at rest, 1 in a gesture), so arm and
+        hand move together.
         """
-        relaxed = np.concatenate([np.zeros(5), np.ones(len(FINGERS))])
+        relaxed = np.concatenate([np.zeros(5), np.ones(len(FINGERS)), [0.0]])
         knots = Knots(relaxed)
         beats = np.zeros((self.frames, 5))
-        for index, (unit, pose, shape) in enumerate(units):
-            gesture = np.concatenate([pose, HAND_SHAPES[shape]])
-            reach = transition_seconds(knots.last_value, gesture, self.rng)
-            knots.add(max(unit.start - reach, knots.last_time + 0.05), knots.last_value)
-            knots.add(max(unit.start, knots.last_time + reach), gesture)
-            # Each beat of a unit lands somewhere a little different in the gesture space.
-            for word in unit.words[1:]:
-                if is_stressed(word) and word.start - knots.last_time > 0.4:
-                    drift = self.rng.normal(0.0, [5.0, 7.0, 6.0, 10.0, 6.0])
-                    knots.add(word.start, gesture + np.concatenate([drift, np.zeros(len(FINGERS))]))
-            hold_until = max(unit.end + self.rng.uniform(0.15, 0.5), knots.last_time + 0.05)
-            following = units[index + 1][0].start if index + 1 < len(units) else np.inf
+        for index, unit in enumerate(units):
+            phrase = unit.phrase
+            gesture = np.concatenate([unit.pose, HAND_SHAPES[unit.shape], [1.0]])
+            reach = transition_seconds(knots.last_value, gesture)
+            knots.add(max(phrase.start - reach, knots.last_time + 0.05), knots.last_value)
+            knots.add(max(phrase.start, knots.last_time + reach), gesture)
+            hold_until = max(phrase.end + HOLD_SECONDS, knots.last_time + 0.05)
+            following = units[index + 1].phrase.start if index + 1 < len(units) else np.inf
             knots.add(hold_until, knots.last_value)
-            if following - hold_until > 0.9:  # retract to rest unless the next unit follows at once
-                knots.add(hold_until + 1.2 * transition_seconds(gesture, relaxed, self.rng), relaxed)
-            # Arriving in the gesture space is the first stroke; beats follow on later words.
-            last_beat = unit.start
-            for word in unit.words:
-                if not is_stressed(word) or word.start - last_beat < 0.3:
-                    continue
-                last_beat = word.start
-                strength = self.style.amplitude * np.clip(0.4 + 0.8 * loudness[self._frame(word.start)], 0.3, 1.2)
-                # The stroke peaks just after the word's onset, the fastest moment of a gesture.
-                stroke = pulse(self.times, word.start - 0.12, 0.18, 0.3)
-                beats += strength * stroke[:, None] * np.array([-5.0, -3.0, 0.0, -16.0, 14.0])[None]
+            if following - hold_until > RETRACT_GAP:
+                knots.add(hold_until + 1.2 * transition_seconds(gesture, relaxed), relaxed)
+            for peak in phrase.peaks:
+                # Each beat lands a little differently; its fastest moment is on the syllable.
+                strength = self.style.amplitude * (0.5 + 0.8 * peak.strength)
+                direction = STROKE + self.rng.normal(0.0, [1.5, 1.5, 2.0, 3.0, 2.0])
+                stroke = pulse(self.times, peak.frame / FPS - 0.1, 0.18, 0.3)
+                beats += strength * stroke[:, None] * direction[None]
         curves = knots.curve(self.times)
-        arm, curl = curves[:, :5] + beats, curves[:, 5:]
+        arm, curl, engaged = curves[:, :5] + beats, curves[:, 5:10], curves[:, 10]
+        follow = engaged * (envelope - 0.5)
+        arm[:, 0] += 8.0 * self.style.amplitude * follow
+        arm[:, 3] += 12.0 * self.style.amplitude * follow
         arm += 1.2 * smooth_noise(self.rng, self.frames, 1.5, dims=5)
         # For the left arm (sign -1) raising is +Z, swinging forward and bending the elbow are -Y,
         # dropping the hand is +Y; the right arm mirrors it.
@@ -394,9 +339,6 @@ class Animator:
             for joint in [n for n in self.skeleton.names if n.startswith(f"b_{side}_{finger}")]:
                 j = self.j(joint)
                 self.angles[:, j, :] = self.skeleton.rest[j][None] * curl[:, finger_index, None]
-
-    def _frame(self, seconds: float) -> int:
-        return int(np.clip(round(seconds * FPS), 0, self.frames - 1))
 
     def limits(self) -> None:
         bounds = {
@@ -415,26 +357,23 @@ def animate(
     skeleton: Skeleton,
     frames: int,
     speaker_words: list[SpokenWord],
-    loudness: np.ndarray,
+    level_db: np.ndarray,
     partner_words: list[SpokenWord],
     rng: np.random.Generator,
 ) -> np.ndarray:
     """BVH channel values (frames, 6 x joints) for a clip of `frames` frames.
 
-    `loudness` holds the speaker's loudness per frame, 0 (silent) to about 1.
+    `level_db` holds the loudness of the speaker's own track per frame, in dB.
     """
     style = Style.draw(rng)
     animator = Animator(skeleton, frames, rng, style)
-    phrases = phrases_of(speaker_words)
-    speaking = np.zeros(frames)
-    for phrase in phrases:
-        speaking[int(phrase.start * FPS) : int(phrase.end * FPS) + 1] = 1.0
+    phrases = analyse(speaker_words, level_db)
     animator.rest_pose()
     animator.breathing()
     animator.sway()
-    animator.torso_lean(speaking)
-    animator.head(phrases, loudness, partner_words)
-    animator.gestures(phrases, loudness)
+    animator.torso_lean(speaking_mask(phrases, frames))
+    animator.head(phrases, partner_words)
+    animator.gestures(phrases, level_db)
     animator.limits()
     angles = gaussian_filter1d(animator.angles, 1.0, axis=0, mode="nearest")
     channels = np.empty((frames, len(skeleton.names), 6))
