@@ -17,9 +17,9 @@ METRIC_ROWS = [
     ("jerk_cm_s3", "average jerk, upper body (cm/s³)"),
     ("wrist_jerk_cm_s3", "average jerk, wrists (cm/s³)"),
     ("wrist_speed_mean_cm_s", "mean wrist speed (cm/s)"),
-    ("wrist_speed_speaking_cm_s", "mean wrist speed while someone speaks (cm/s)"),
+    ("wrist_speed_speaking_cm_s", "mean wrist speed while the speaker talks (cm/s)"),
     ("hellinger_wrist_speed_vs_natural", "Hellinger distance of wrist-speed histograms to natural (0 best)"),
-    ("frozen_longest_s", "longest frozen stretch while speaking (s)"),
+    ("frozen_longest_s", "longest frozen stretch while the speaker talks (s)"),
     ("beat_consistency", "beat consistency with audio onsets (σ 0.1 s)"),
     ("coupling_matched", "speech–motion coupling r, own audio"),
     ("coupling_mismatched", "speech–motion coupling r, shifted audio"),
@@ -58,7 +58,11 @@ VALIDATION_MODES = [
     ("with_transcript", "model, with transcript"),
     ("audio_only", "model, audio only"),
 ]
-SPEECH_MODES = [("with_transcript", "with transcript"), ("audio_only", "audio only")]
+SPEECH_MODES = [
+    ("audio_only", "audio only, every recording"),
+    ("transcribed_audio_only", "audio only, those with words"),
+    ("with_transcript", "with transcript, those with words"),
+]
 
 
 def speech_section(bundle: Path) -> str:
@@ -72,7 +76,7 @@ def speech_section(bundle: Path) -> str:
     with_words = sum(1 for r in recordings.values() if r["transcript"])
     return (
         f"On {len(recordings)} real recordings of human speech ({seconds / 60:.1f} min, `{Path(speech['data']).name}`; "
-        f"{with_words} with word transcripts, so the transcript column covers those only), which the model never "
+        f"{with_words} with word transcripts), which the model never "
         f"heard, computed by `python -m recell_train.evaluate --speech` (`speech-metrics.json` beside this card "
         f"holds every recording's figures):\n\n" + metrics_table(speech, SPEECH_MODES)
     )

@@ -28,7 +28,9 @@ All metrics work on 3-D joint positions (from `recell positions`):
   talks, in which both wrists move slower than 2 cm/s (each wrist's speed
   smoothed by the same 15-frame moving average, so that jitter of a few
   millimetres does not count as a gesture; seconds, over 3 s counts as
-  frozen). Talking is found from the audio alone (`talking`).
+  frozen). On held-out clips the speaker talks inside the words of their
+  transcript; on recordings without motion, talking is found from the audio
+  alone (`talking`).
 """
 
 from __future__ import annotations
@@ -152,14 +154,22 @@ def coupling(level: np.ndarray, positions: np.ndarray, wrists: list[int]) -> dic
     return {"matched": matched, "mismatched": mismatched, "gain": matched - mismatched}
 
 
+def bridged(voiced: np.ndarray) -> np.ndarray:
+    """Pauses under 0.5 s bridged, blips under 0.2 s dropped."""
+    return binary_opening(binary_closing(voiced, np.ones(int(0.5 * FPS))), np.ones(int(0.2 * FPS)))
+
+
 def talking(level: np.ndarray) -> np.ndarray:
     """(frames,) True where someone speaks, from the loudness envelope alone: within 30 dB of the
-    recording's loud level and 10 dB above its noise floor, pauses under 0.5 s bridged."""
+    recording's loud level and 10 dB above its noise floor."""
     envelope = np.convolve(level, np.ones(5) / 5, mode="same")
     threshold = max(np.percentile(envelope, 10) + 10.0, np.percentile(envelope, 95) - 30.0)
-    voiced = envelope > threshold
-    voiced = binary_closing(voiced, np.ones(int(0.5 * FPS)))
-    return binary_opening(voiced, np.ones(int(0.2 * FPS)))
+    return bridged(envelope > threshold)
+
+
+def in_words(features: np.ndarray, text_columns: list[int]) -> np.ndarray:
+    """(frames,) True inside the transcript's words: `recell features` spreads them over the text columns."""
+    return bridged(features[:, text_columns[0] : text_columns[1]].any(axis=1))
 
 
 def longest_run(mask: np.ndarray) -> int:
@@ -187,11 +197,12 @@ def rounded(value: float | None, digits: int) -> float | None:
 
 
 def summary(items: list[dict], natural_hist: np.ndarray | None, wrists: list[int], upper: list[int]) -> dict:
-    """Metrics over clips; each item holds positions, level (dB per frame) and onsets."""
+    """Metrics over clips; each item holds positions, level (dB per frame), onsets and where the
+    speaker talks (speaking, per frame)."""
     acc_jerk = np.array([acceleration_and_jerk(i["positions"], upper) for i in items])
     wrist_speeds = np.concatenate([speeds(i["positions"], wrists).ravel() for i in items])
     speaking_speeds = np.concatenate(
-        [speeds(i["positions"], wrists)[talking(i["level"])[1 : len(i["positions"])]].ravel() for i in items]
+        [speeds(i["positions"], wrists)[i["speaking"][1 : len(i["positions"])]].ravel() for i in items]
     )
     couplings = [c for c in (coupling(i["level"], i["positions"], wrists) for i in items) if c is not None]
     result = {
@@ -200,7 +211,7 @@ def summary(items: list[dict], natural_hist: np.ndarray | None, wrists: list[int
         "wrist_jerk_cm_s3": round(float(np.mean([wrist_jerk(i["positions"], wrists) for i in items])), 1),
         "wrist_speed_mean_cm_s": round(float(wrist_speeds.mean()), 2),
         "wrist_speed_speaking_cm_s": round(float(speaking_speeds.mean()), 2) if len(speaking_speeds) else None,
-        "frozen_longest_s": round(max(frozen_seconds(i["positions"], wrists, talking(i["level"])) for i in items), 2),
+        "frozen_longest_s": round(max(frozen_seconds(i["positions"], wrists, i["speaking"]) for i in items), 2),
         "beat_consistency": round(
             float(np.mean([beat_consistency(motion_beats(i["positions"], upper), i["onsets"]) for i in items])), 4
         ),
@@ -219,12 +230,17 @@ class Generator:
     def __init__(self, bundle: Path, scratch: Path) -> None:
         self.bundle, self.scratch = bundle, scratch
         self.trained = Trained.load(bundle / "weights.pt")
-        skeleton = json.loads((bundle / "bundle.json").read_text())["skeleton"]
+        description = json.loads((bundle / "bundle.json").read_text())
+        skeleton = description["skeleton"]
+        self.text_columns = description["input"]["text_columns"]
         self.upper, self.wrists = joint_indices(skeleton, UPPER_BODY), joint_indices(skeleton, WRISTS)
 
-    def positions(self, wav: Path, words: Path | None) -> np.ndarray:
-        generation = generate(self.trained, speech_features(self.bundle, wav, words))
-        out = self.scratch / f"{wav.stem}.{'words' if words else 'audio'}.bvh"
+    def features(self, wav: Path, words: Path | None) -> np.ndarray:
+        return speech_features(self.bundle, wav, words)
+
+    def positions(self, features: np.ndarray) -> np.ndarray:
+        generation = generate(self.trained, features)
+        out = self.scratch / "generated.bvh"
         write_bvh(self.bundle, generation.poses, out)
         return recell.joint_positions(out)
 
@@ -237,23 +253,22 @@ def recording(wav: Path, frames: int | None = None) -> dict:
 
 
 def evaluate(bundle: Path, genea: Path, limit: int | None = None) -> dict:
+    """On held-out clips, where the speaker talks is read from their transcript (the partner's
+    speech is not theirs)."""
     clips = sorted((genea / "val" / "wav").glob("*.wav"))[:limit]
     if not clips:
         raise DataError(f"{genea / 'val' / 'wav'}: no held-out clips to evaluate on")
-    modes = {"natural": None, "with_transcript": True, "audio_only": False}
-    collected: dict[str, list[dict]] = {mode: [] for mode in modes}
+    collected: dict[str, list[dict]] = {"natural": [], "with_transcript": [], "audio_only": []}
     with tempfile.TemporaryDirectory() as scratch:
         generator = Generator(bundle, Path(scratch))
         for wav in tqdm(clips, desc="evaluate", unit="clip"):
             natural = recell.joint_positions(genea / "val" / "bvh" / f"{wav.stem}.bvh")
-            audio = recording(wav, len(natural))
-            for mode, transcript in modes.items():
-                if transcript is None:
-                    positions = natural
-                else:
-                    words = genea / "val" / "tsv" / f"{wav.stem}.tsv" if transcript else None
-                    positions = generator.positions(wav, words)
-                collected[mode].append({"positions": positions, **audio})
+            with_words = generator.features(wav, genea / "val" / "tsv" / f"{wav.stem}.tsv")
+            audio = {**recording(wav, len(natural)), "speaking": in_words(with_words, generator.text_columns)}
+            collected["natural"].append({"positions": natural, **audio})
+            collected["with_transcript"].append({"positions": generator.positions(with_words), **audio})
+            audio_only = generator.features(wav, None)
+            collected["audio_only"].append({"positions": generator.positions(audio_only), **audio})
     natural_hist = histogram(
         np.concatenate([speeds(i["positions"], generator.wrists).ravel() for i in collected["natural"]])
     )
@@ -271,23 +286,27 @@ def transcript_of(wav: Path) -> Path | None:
 
 
 def evaluate_speech(bundle: Path, folder: Path) -> dict:
-    """Motion statistics of a bundle on recordings without motion, per file and over all."""
+    """Motion statistics of a bundle on recordings without motion, per file and over all: audio
+    only over every recording, and both modes over the recordings that have a transcript."""
     wavs = sorted(folder.glob("*.wav"))
     if not wavs:
         raise DataError(f"{folder}: no .wav recordings")
-    modes = {"audio_only": [], "with_transcript": []}
+    modes: dict[str, list[dict]] = {"audio_only": [], "transcribed_audio_only": [], "with_transcript": []}
     results: dict = {"data": str(folder), "recordings": {}}
     with tempfile.TemporaryDirectory() as scratch:
         generator = Generator(bundle, Path(scratch))
         for wav in tqdm(wavs, desc="evaluate", unit="recording"):
             audio = recording(wav)
+            audio["speaking"] = talking(audio["level"])
             words = transcript_of(wav)
             per_file = {"seconds": round(len(audio["level"]) / FPS, 2), "transcript": words.name if words else None}
             for mode, transcript in (("audio_only", None), ("with_transcript", words)):
                 if mode == "with_transcript" and transcript is None:
                     continue
-                item = {"positions": generator.positions(wav, transcript), **audio}
+                item = {"positions": generator.positions(generator.features(wav, transcript)), **audio}
                 modes[mode].append(item)
+                if mode == "audio_only" and words is not None:
+                    modes["transcribed_audio_only"].append(item)
                 per_file[mode] = summary([item], None, generator.wrists, generator.upper)
             results["recordings"][wav.name] = per_file
     for mode, items in modes.items():

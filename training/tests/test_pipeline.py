@@ -16,6 +16,7 @@ import pytest
 
 from recell_train import recell
 from recell_train.data import DataError
+from recell_train.evaluate import evaluate_speech
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
 from recell_train.infer import main as infer_main
 from recell_train.reference import Trained, generate
@@ -182,3 +183,20 @@ def test_unknown_characters_are_reported(bundle, tmp_path, capsys):
         ["--bundle", str(bundle), str(SPEECH / "bobby.wav"), "--words", str(words), "-o", str(tmp_path / "x.bvh")]
     )
     assert "characters outside the vocabulary, fed as UNK" in capsys.readouterr().err
+
+
+def test_evaluate_on_speech_without_motion(bundle, tmp_path):
+    """`evaluate --speech`: every recording in both modes where it has a transcript, audio only
+    where it has none; clips too short for the shifted-audio baseline have no coupling gain."""
+    for name in ("mary.wav", "mary.TextGrid", "bobby.wav"):
+        shutil.copy(SPEECH / name, tmp_path / name)
+    result = evaluate_speech(bundle, tmp_path)
+    assert set(result["recordings"]) == {"mary.wav", "bobby.wav"}
+    assert result["recordings"]["mary.wav"]["transcript"] == "mary.TextGrid"
+    assert "with_transcript" in result["recordings"]["mary.wav"]
+    assert "with_transcript" not in result["recordings"]["bobby.wav"]
+    for mode in ("audio_only", "transcribed_audio_only", "with_transcript"):
+        assert result[mode]["wrist_speed_speaking_cm_s"] >= 0.0
+        assert result[mode]["coupling_gain"] is None  # both are under 10.5 s
+    with pytest.raises(DataError, match="no .wav recordings"):
+        evaluate_speech(bundle, tmp_path / "nothing-here")

@@ -15,7 +15,8 @@ from recell_train import recell
 from recell_train.diagnose import current_animate, study_generator
 from recell_train.evaluate import WRISTS, coupling, speeds
 from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, level_db, make_clip
-from recell_train.synth.motion import FPS, Skeleton
+from recell_train.synth.motion import FPS, HAND_SHAPES, Skeleton, gesture_pose, hand_shape
+from recell_train.synth.prosody import SpokenWord, analyse
 from recell_train.synth.tts import ESPEAK_VOICES, Synthesizer, Voice
 
 SENTENCE = "Well, I think the old house was beautiful, and my friend painted the kitchen yesterday."
@@ -121,6 +122,33 @@ def test_ground_truth_couples_motion_to_speech(skeleton_path):
             positions = recell.joint_positions(Path(scratch) / "clip.bvh")
         gains.append(coupling(level_db(clip.audio, SAMPLE_RATE, len(positions)), positions, wrists)["gain"])
     assert np.mean(gains) >= 0.35, gains
+
+
+def syllables(level: np.ndarray, start: float, count: int, db: float) -> list[int]:
+    """Writes `count` syllables 0.35 s apart into a dB envelope: a 6 dB bump over a voiced floor."""
+    centres = []
+    for k in range(count):
+        centre = int((start + 0.15 + 0.35 * k) * FPS)
+        level[centre - 4 : centre + 5] = db - 6.0 + 6.0 * np.hanning(9)
+        centres.append(centre)
+    return centres
+
+
+def test_phrase_choices_follow_its_loudness():
+    """Strokes land on the syllables' loudness peaks; a phrase spoken louder gets a higher, wider
+    gesture and a more open hand."""
+    level = np.full(10 * FPS, -90.0)
+    quiet = syllables(level, 1.0, 5, -32.0)
+    loud = syllables(level, 5.0, 5, -18.0)
+    words = [SpokenWord("word", 1.0 + 0.35 * k, 1.3 + 0.35 * k) for k in range(5)]
+    words += [SpokenWord("word", 5.0 + 0.35 * k, 5.3 + 0.35 * k) for k in range(5)]
+    first, second = analyse(words, level)
+    assert [p.frame for p in first.peaks] == quiet and [p.frame for p in second.peaks] == loud
+    assert first.emphasis < second.emphasis
+    assert all(a.strength < b.strength for a, b in zip(first.peaks, second.peaks, strict=True))
+    quiet_pose, loud_pose = gesture_pose(first, 1.0), gesture_pose(second, 1.0)
+    assert loud_pose[0] > quiet_pose[0] and loud_pose[1] > quiet_pose[1], "raised higher and further forward"
+    assert list(HAND_SHAPES).index(hand_shape(second.emphasis)) > list(HAND_SHAPES).index(hand_shape(first.emphasis))
 
 
 def test_choices_follow_the_speech(skeleton_path):
