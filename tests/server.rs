@@ -586,6 +586,16 @@ async fn http_endpoints() {
     assert_eq!(model["name"], "default");
     assert_eq!(model["latency_frames"], 34);
     assert_eq!(model["skeleton"]["joints"].as_array().unwrap().len(), 83);
+    let bundle: Value =
+        serde_json::from_str(&std::fs::read_to_string("models/default/bundle.json").unwrap())
+            .unwrap();
+    for evaluation in ["validation", "real_speech"] {
+        assert!(
+            model["metrics"][evaluation].is_object(),
+            "{evaluation} missing"
+        );
+    }
+    assert_eq!(model["metrics"], bundle["metrics"]);
     let (status, page) = http_get(server.addr, "/").await;
     assert_eq!(status, 200);
     assert!(page.contains("/v1/stream"));

@@ -83,9 +83,13 @@ def speech_section(bundle: Path) -> str:
 
 
 def quality_remark(metrics: dict) -> str:
-    """A plain sentence on how much the model moves compared with the ground truth."""
-    ratio = metrics["with_transcript"]["wrist_speed_mean_cm_s"] / metrics["natural"]["wrist_speed_mean_cm_s"]
-    remark = f"The model's wrists move at {ratio:.0%} of the ground truth's mean speed"
+    """Plain sentences on how much the model moves, and how closely with the speech, against its ground truth."""
+    natural, model = metrics["natural"], metrics["with_transcript"]
+    ratio = model["wrist_speed_mean_cm_s"] / natural["wrist_speed_mean_cm_s"]
+    remark = f"With the transcript, the model's wrists move at {ratio:.0%} of the ground truth's mean speed"
+    if natural.get("coupling_gain") and model.get("coupling_gain") is not None:
+        coupled = model["coupling_gain"] / natural["coupling_gain"]
+        remark += f" and its coupling gain is {coupled:.0%} of the ground truth's"
     if ratio < 0.5:
         return (
             remark + ": it stays close to the mean pose and gestures far less than its training data (the "
@@ -93,6 +97,16 @@ def quality_remark(metrics: dict) -> str:
             "Treat this bundle as a working default for the plumbing, not as a good gesture model."
         )
     return remark + "."
+
+
+def schedule(config: dict) -> str:
+    zeroing = f"zeroing schedule (the fed-back latent zeroed with p = {config['feedback_probability']})"
+    if config["recell_epochs"] <= config["zeroing_epochs"]:
+        return zeroing + " in every epoch"
+    return (
+        f"{zeroing} for the first {config['zeroing_epochs']} epochs, then teacher forcing with "
+        f"p = {config['feedback_probability']}"
+    )
 
 
 def selection_line(provenance: dict) -> str:
@@ -148,8 +162,7 @@ sub-sequences had the text and the flag zeroed, so the model also gestures from 
 ## Training
 - Auto-encoder: {config["ae_epochs"]} epochs, batch {config["ae_batch"]}; ReCell: {config["recell_epochs"]}
   epochs of {config["sequences_per_epoch"] or "all"} sub-sequences of {config["sequence"]} frames (stride
-  {config["stride"]}), batch {config["recell_batch"]}; zeroing schedule for the first {config["zeroing_epochs"]}
-  epochs, then teacher forcing with p = {config["feedback_probability"]}; loss MSE +
+  {config["stride"]}), batch {config["recell_batch"]}; {schedule(config)}; loss MSE +
   {config["difference_loss_weight"]} × MSE of frame differences; Adam, learning rate {config["learning_rate"]};
   seed {config["seed"]}.
 - Took {minutes:.0f} min on {provenance["machine"]} (torch {provenance["torch"]}, CPU only).

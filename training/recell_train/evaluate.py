@@ -6,6 +6,8 @@ truth, in both modes (with the transcript, and audio only), written to
 DIR/metrics.json. With --speech: on a folder of speech recordings without
 motion (every *.wav in it; a .TextGrid or .tsv of the same name adds the
 transcript mode), per recording and over all, written to --out or printed.
+The figures over all clips also go into the "metrics" of DIR/bundle.json
+("validation" and "real_speech"), which `GET /v1/model` reports.
 
 All metrics work on 3-D joint positions (from `recell positions`):
 - average acceleration and jerk (second and third finite differences, norm
@@ -43,6 +45,7 @@ from pathlib import Path
 
 import librosa
 import numpy as np
+import soundfile
 from scipy.ndimage import binary_closing, binary_opening
 from scipy.signal import argrelextrema
 from tqdm import tqdm
@@ -246,7 +249,8 @@ class Generator:
 
 
 def recording(wav: Path, frames: int | None = None) -> dict:
-    samples, rate = librosa.load(wav, sr=None, mono=True)
+    samples, rate = soundfile.read(wav, dtype="float32", always_2d=True)
+    samples = samples.mean(axis=1)  # channels mixed as `recell` reads them
     frames = frames or int(len(samples) * FPS / rate)
     onsets = librosa.onset.onset_detect(y=samples, sr=rate, units="time")
     return {"level": level_db(samples, rate, frames), "onsets": onsets}
@@ -336,7 +340,17 @@ def main(argv: list[str] | None = None) -> None:
     out = args.out or (args.bundle / "metrics.json" if args.data else None)
     if out:
         out.write_text(json.dumps(metrics, indent=2) + "\n")
-    print(json.dumps({k: v for k, v in metrics.items() if k != "recordings"}, indent=2))
+    overall = {k: v for k, v in metrics.items() if k != "recordings"}
+    record_in_bundle(args.bundle, "validation" if args.data else "real_speech", overall)
+    print(json.dumps(overall, indent=2))
+
+
+def record_in_bundle(bundle: Path, key: str, metrics: dict) -> None:
+    """Keeps the figures in bundle.json too, where the server reports them (`GET /v1/model`)."""
+    path = bundle / "bundle.json"
+    description = json.loads(path.read_text())
+    description["metrics"][key] = metrics
+    path.write_text(json.dumps(description, indent=1) + "\n")
 
 
 if __name__ == "__main__":

@@ -379,9 +379,9 @@ def plot_losses(out: Path) -> None:
     import matplotlib.pyplot as plt
 
     records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    fig, axes = plt.subplots(1, 2, figsize=(9, 3.2))
+    fig, axes = plt.subplots(1, 3, figsize=(13, 3.2))
     for ax, stage, title in zip(
-        axes, ["ae", "recell"], ["auto-encoder (MSE)", "ReCell (MSE + 0.6 diff MSE)"], strict=True
+        axes, ["ae", "recell"], ["auto-encoder (MSE)", "ReCell (MSE + 0.6 diff MSE), 10 frames"], strict=False
     ):
         rows = [r for r in records if r["stage"] == stage]
         for key in ("train_loss", "val_loss"):
@@ -392,6 +392,14 @@ def plot_losses(out: Path) -> None:
         ax.set_xlabel("epoch")
         ax.set_yscale("log")
         ax.legend(fontsize=8)
+    checked = [r for r in records if r["stage"] == "recell" and "free_mse" in r]
+    if checked:
+        epochs = [r["epoch"] for r in checked]
+        axes[2].plot(epochs, [r["free_mse"] for r in checked], label="latent MSE")
+        axes[2].plot(epochs, [r["motion_ratio"] for r in checked], label="motion / ground truth")
+        axes[2].set_title("ReCell running freely on held-out clips", fontsize=9)
+        axes[2].set_xlabel("epoch")
+        axes[2].legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out / "loss.png", dpi=90)
     plt.close(fig)

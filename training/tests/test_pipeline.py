@@ -17,6 +17,7 @@ import pytest
 from recell_train import recell
 from recell_train.data import DataError
 from recell_train.evaluate import evaluate_speech
+from recell_train.evaluate import main as evaluate_main
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
 from recell_train.infer import main as infer_main
 from recell_train.reference import Trained, generate
@@ -190,7 +191,10 @@ def test_evaluate_on_speech_without_motion(bundle, tmp_path):
     where it has none; clips too short for the shifted-audio baseline have no coupling gain."""
     for name in ("mary.wav", "mary.TextGrid", "bobby.wav"):
         shutil.copy(SPEECH / name, tmp_path / name)
-    result = evaluate_speech(bundle, tmp_path)
+    evaluate_main(["--bundle", str(bundle), "--speech", str(tmp_path), "--out", str(tmp_path / "speech.json")])
+    result = json.loads((tmp_path / "speech.json").read_text())
+    recorded = json.loads((bundle / "bundle.json").read_text())["metrics"]["real_speech"]
+    assert recorded == {k: v for k, v in result.items() if k != "recordings"}, "the bundle keeps the figures"
     assert set(result["recordings"]) == {"mary.wav", "bobby.wav"}
     assert result["recordings"]["mary.wav"]["transcript"] == "mary.TextGrid"
     assert "with_transcript" in result["recordings"]["mary.wav"]
