@@ -125,7 +125,7 @@ def study_model(bundle: Path, genea: Path, limit: int) -> dict:
             write_bvh(bundle, poses, scratch / "poses.bvh")
             return mean_speed(recell.joint_positions(scratch / "poses.bvh")[:, wrists])
 
-        rows = []
+        speeds_row, ratios = [], []
         for clip in tqdm(clips, desc="model", unit="clip"):
             wav = genea / "val" / "wav" / f"{clip.name}.wav"
             features = speech_features(bundle, wav, genea / "val" / "tsv" / f"{clip.name}.tsv")
@@ -138,23 +138,21 @@ def study_model(bundle: Path, genea: Path, limit: int) -> dict:
             free = generate(trained, features)
             forced = teacher_forced(trained, features, truth_latents)
             variance_ratio = free.unit_poses.var(axis=0) / np.maximum(truth_unit.var(axis=0), 1e-9)
-            rows.append(
+            speeds_row.append(
                 {
                     "ground_truth": wrist_speed(clip.pose),
                     "free_running": wrist_speed(free.poses),
                     "teacher_forced": wrist_speed(forced),
                     "audio_only": wrist_speed(generate(trained, audio_only).poses),
                     "silence": wrist_speed(generate(trained, silence).poses),
-                    "variance_ratio_median": float(np.median(variance_ratio)),
-                    "variance_ratio_mean": float(variance_ratio.mean()),
                 }
             )
-    result = {key: round(float(np.mean([r[key] for r in rows])), 4) for key in rows[0]}
-    return {
-        "clips": len(rows),
-        "wrist_speed_cm_s": {k: v for k, v in result.items() if "variance" not in k},
-        **{k: v for k, v in result.items() if "variance" in k},
-    }
+            ratios.append({"median": float(np.median(variance_ratio)), "mean": float(variance_ratio.mean())})
+    return {"clips": len(clips), "wrist_speed_cm_s": column_means(speeds_row), "variance_ratio": column_means(ratios)}
+
+
+def column_means(rows: list[dict]) -> dict:
+    return {key: round(float(np.mean([r[key] for r in rows])), 4) for key in rows[0]}
 
 
 def main(argv: list[str] | None = None) -> None:
