@@ -14,7 +14,8 @@ use serde_json::{Value, json};
 use tokio::time::Instant;
 
 use client::{
-    Client, Closed, TestServer, example, generated_lines, http_get, silence_s16, wav_bytes,
+    Client, Closed, TestServer, example, generated_lines, http_get, http_get_with, silence_s16,
+    wav_bytes,
 };
 use recell::client::load::LoadPlan;
 use recell::model::Model;
@@ -546,6 +547,19 @@ async fn api_keys_from_header_or_token() {
             .await,
         3.0
     );
+    // A browser cannot read why its upgrade failed; the page asks again with
+    // a plain request, which gets the refusal itself before any upgrade check.
+    let (status, body) = http_get(server.addr, "/v1/stream?token=gamma").await;
+    assert_eq!(status, 401);
+    assert_eq!(
+        serde_json::from_str::<Value>(&body).unwrap()["code"],
+        "unauthorized"
+    );
+    let (status, _) = http_get(server.addr, "/v1/stream?token=alpha").await;
+    assert!(
+        (400..500).contains(&status) && status != 401,
+        "a plain request with a good key: {status}"
+    );
     server.stop().await;
 }
 
@@ -565,6 +579,15 @@ async fn pages_from_other_origins_are_refused_unless_listed() {
         } else {
             assert_eq!(Client::refused(&url, &headers).await.0, 403, "{origin}");
         }
+        // A page served elsewhere (the demo with `?server=`) reads the model
+        // through CORS, when its origin may open streams.
+        let (status, response_headers, _) = http_get_with(server.addr, "/v1/model", &headers).await;
+        assert_eq!(status, 200);
+        let shared = response_headers
+            .iter()
+            .find(|(name, _)| name == "access-control-allow-origin")
+            .map(|(_, value)| value.as_str());
+        assert_eq!(shared, allowed.then_some(origin), "{origin}");
     }
     server.stop().await;
 }
@@ -598,7 +621,28 @@ async fn http_endpoints() {
     assert_eq!(model["metrics"], bundle["metrics"]);
     let (status, page) = http_get(server.addr, "/").await;
     assert_eq!(status, 200);
-    assert!(page.contains("/v1/stream"));
+    assert!(
+        page.contains("js/app.js"),
+        "the browser demo is served at /"
+    );
+    // Browsers refuse ES modules served without a JavaScript type.
+    for module in [
+        "/js/app.js",
+        "/vendor/three/three.module.js",
+        "/vendor/three/three.core.js",
+    ] {
+        let (status, headers, _) = http_get_with(server.addr, module, &[]).await;
+        assert_eq!(status, 200, "{module}");
+        let content_type = headers
+            .iter()
+            .find(|(name, _)| name == "content-type")
+            .unwrap();
+        assert!(
+            content_type.1.contains("javascript"),
+            "{module}: {}",
+            content_type.1
+        );
+    }
     let metrics = server.metrics().await;
     for family in [
         "recell_sessions_active",

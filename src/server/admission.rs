@@ -1,7 +1,9 @@
 //! Who may open a stream: the API key check (`Authorization: Bearer KEY` or
 //! `?token=KEY`) and the Origin allow-list for browser pages. A refused
 //! request gets a plain HTTP error before any WebSocket upgrade, with the
-//! same JSON `error` body the protocol uses.
+//! same JSON `error` body the protocol uses. Pages of the allowed origins may
+//! also read `/v1/model` and those refusals (CORS), which a page served from
+//! elsewhere (the demo with `?server=`) needs.
 
 use super::config::ServerConfig;
 use super::protocol::error_json;
@@ -60,6 +62,22 @@ impl IntoResponse for Refusal {
         }
         response
     }
+}
+
+/// Lets a cross-origin page whose origin may open streams read `response`.
+pub fn share_with_page(
+    config: &ServerConfig,
+    headers: &HeaderMap,
+    mut response: Response,
+) -> Response {
+    if let Some(origin) = headers.get(header::ORIGIN)
+        && check_origin(&config.allowed_origins, headers).is_ok()
+    {
+        let response_headers = response.headers_mut();
+        response_headers.insert(header::ACCESS_CONTROL_ALLOW_ORIGIN, origin.clone());
+        response_headers.insert(header::VARY, header::HeaderValue::from_static("Origin"));
+    }
+    response
 }
 
 /// Checks the request's key and origin.

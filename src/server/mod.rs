@@ -28,6 +28,7 @@ use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use axum::Router;
 use axum::extract::ws::WebSocketUpgrade;
+use axum::extract::ws::rejection::WebSocketUpgradeRejection;
 use axum::extract::{ConnectInfo, Query, State};
 use axum::http::{HeaderMap, StatusCode, header};
 use axum::response::{IntoResponse, Response};
@@ -197,7 +198,9 @@ async fn stream(
     ConnectInfo(peer): ConnectInfo<SocketAddr>,
     headers: HeaderMap,
     Query(query): Query<StreamQuery>,
-    upgrade: WebSocketUpgrade,
+    // Admission comes first, so that a plain request (a browser page finding
+    // out why its upgrade failed) learns the refusal, not a missing upgrade.
+    upgrade: Result<WebSocketUpgrade, WebSocketUpgradeRejection>,
 ) -> Response {
     let admitted = admission::admit(&state.config, &headers, query.token.as_deref()).and_then(
         |()| match *state.phase.borrow() {
@@ -208,8 +211,12 @@ async fn stream(
     if let Err(refusal) = admitted {
         info!(%peer, reason = refusal.reason(), "connection refused");
         state.metrics.rejected(refusal.reason());
-        return refusal.into_response();
+        return admission::share_with_page(&state.config, &headers, refusal.into_response());
     }
+    let upgrade = match upgrade {
+        Ok(upgrade) => upgrade,
+        Err(rejection) => return rejection.into_response(),
+    };
     let limits = &state.config.limits;
     let upgrade = upgrade
         .max_message_size(limits.max_message_bytes)
@@ -240,9 +247,10 @@ async fn metrics_text(State(state): State<Arc<AppState>>) -> Response {
         .into_response()
 }
 
-async fn model_description(State(state): State<Arc<AppState>>) -> Response {
+async fn model_description(State(state): State<Arc<AppState>>, headers: HeaderMap) -> Response {
     let body = state.model.description.clone();
-    ([(header::CONTENT_TYPE, "application/json")], body).into_response()
+    let response = ([(header::CONTENT_TYPE, "application/json")], body).into_response();
+    admission::share_with_page(&state.config, &headers, response)
 }
 
 /// The web/ folder beside the binary, else the source tree's.
