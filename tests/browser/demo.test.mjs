@@ -313,14 +313,21 @@ test('a server stopped mid-stream is reported, the poses kept, and the page stay
   await page.close();
 });
 
-test('the page from a static server plays the sample through recell on another origin', async () => {
+test('the page from a static server plays the sample through recell on another origin, on a narrow window, from the keyboard', async () => {
   const web = await staticServer();
   const server = await serve('--allowed-origins', web.url);
   try {
     const { page, problems } = await openDemo(`${web.url}/?server=${encodeURIComponent(server.url)}`);
-    await page.check('input[value="sample"]');
-    await page.click('#start');
+    await page.setViewportSize({ width: 400, height: 860 });
+    const canvas = await page.locator('#figure').boundingBox();
+    assert.ok(canvas.width <= 400 && canvas.height > 200, `the figure fits a narrow window: ${JSON.stringify(canvas)}`);
+    await page.focus('input[value="mic"]');
+    await page.keyboard.press('ArrowDown'); // radio buttons move with the arrow keys: the sample
+    assert.equal(await page.isChecked('input[value="sample"]'), true);
+    await page.focus('#start');
+    await page.keyboard.press('Enter');
     await waitForFrames(page, 45);
+    await page.screenshot({ path: join(artifacts, 'narrow-window.png'), fullPage: true });
     assert.equal(await page.evaluate(() => window.recellDemo.outOfOrder), 0);
     assert.match(await page.textContent('#state'), /streaming \(acoustic_corpus\.wav\)/);
     await page.click('#stop');
