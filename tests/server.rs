@@ -644,6 +644,28 @@ async fn http_endpoints() {
         );
     }
     let metrics = server.metrics().await;
+    // Every reason is a series from the start, at 0.
+    for series in [
+        "recell_sessions_rejected_total{reason=\"server_full\"} 0",
+        "recell_sessions_rejected_total{reason=\"unauthorized\"} 0",
+        "recell_sessions_failed_total{reason=\"bad_start\"} 0",
+        "recell_sessions_failed_total{reason=\"internal\"} 0",
+    ] {
+        assert!(metrics.contains(series), "{series} missing");
+    }
+    // The Grafana dashboard of deploy/ only plots what the server exports.
+    let dashboard = std::fs::read_to_string("deploy/grafana/recell-dashboard.json").unwrap();
+    let plotted: std::collections::BTreeSet<&str> = dashboard
+        .split(|c: char| !(c.is_ascii_alphanumeric() || c == '_'))
+        .filter(|word| word.starts_with("recell_"))
+        .collect();
+    assert!(plotted.len() >= 6, "{plotted:?}");
+    for name in plotted {
+        assert!(
+            metrics.contains(&format!("\n{name}")),
+            "the dashboard plots {name}, which /metrics lacks"
+        );
+    }
     for family in [
         "recell_sessions_active",
         "recell_step_batch_size",

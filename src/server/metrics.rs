@@ -1,6 +1,8 @@
 //! The server's Prometheus metrics (served as text at `/metrics`): sessions
 //! active, started, rejected and failed by reason, frames emitted, the added
-//! per-frame latency, and the engine's step batch sizes and durations.
+//! per-frame latency, and the engine's step batch sizes and durations. Every
+//! reason a session can be refused or fail for is exported from the start, at
+//! 0, so that dashboards and alerts see the series before the first event.
 
 use std::time::Duration;
 
@@ -11,6 +13,8 @@ use prometheus_client::metrics::gauge::Gauge;
 use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
+use super::admission::Refusal;
+use super::protocol::ErrorCode;
 use crate::engine::TickObserver;
 
 #[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
@@ -47,7 +51,31 @@ impl Metrics {
             step_duration: Histogram::new(exponential_buckets(0.0001, 2.0, 14)),
         };
         metrics.register();
+        metrics.start_every_reason_at_zero();
         metrics
+    }
+
+    fn start_every_reason_at_zero(&self) {
+        let refusals = [
+            Refusal::BadKey,
+            Refusal::Origin(String::new()),
+            Refusal::GoingAway,
+        ];
+        let rejected = refusals
+            .iter()
+            .map(Refusal::reason)
+            .chain([ErrorCode::ServerFull.name()]);
+        for reason in rejected {
+            self.rejected.get_or_create(&Reason { reason });
+        }
+        for code in ErrorCode::ALL
+            .into_iter()
+            .filter(|code| *code != ErrorCode::ServerFull)
+        {
+            self.failed.get_or_create(&Reason {
+                reason: code.name(),
+            });
+        }
     }
 
     fn register(&mut self) {
