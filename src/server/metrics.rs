@@ -61,20 +61,14 @@ impl Metrics {
             Refusal::Origin(String::new()),
             Refusal::GoingAway,
         ];
-        let rejected = refusals
-            .iter()
-            .map(Refusal::reason)
-            .chain([ErrorCode::ServerFull.name()]);
-        for reason in rejected {
-            self.rejected.get_or_create(&Reason { reason });
+        let rejected = refusals.iter().map(Refusal::reason);
+        for reason in rejected.chain([ErrorCode::ServerFull.name()]) {
+            create_series(&self.rejected, reason);
         }
-        for code in ErrorCode::ALL
-            .into_iter()
-            .filter(|code| *code != ErrorCode::ServerFull)
-        {
-            self.failed.get_or_create(&Reason {
-                reason: code.name(),
-            });
+        for code in ErrorCode::ALL {
+            if code != ErrorCode::ServerFull {
+                create_series(&self.failed, code.name());
+            }
         }
     }
 
@@ -121,6 +115,11 @@ impl Metrics {
             .expect("writing to a String cannot fail");
         text
     }
+}
+
+/// A counter of `family` for `reason`, at 0 until it counts.
+fn create_series(family: &Family<Reason, Counter>, reason: &'static str) {
+    let _series = family.get_or_create(&Reason { reason });
 }
 
 impl Default for Metrics {
