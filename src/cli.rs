@@ -461,10 +461,51 @@ fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
     })
 }
 
+/// The exit status of `recell stream` when a server shutdown cut the stream
+/// short (0: completed, 1: failed).
+pub const CUT_SHORT_STATUS: u8 = 3;
+
+/// `recell stream` saved the poses of a stream that a server shutdown ended
+/// early (`going_away`): not a failure, not a complete stream either.
+#[derive(Debug, thiserror::Error)]
+#[error(
+    "the server shut down during the stream: {frames} frames for the {audio_seconds:.2} s of audio \
+     it received were saved"
+)]
+pub struct CutShort {
+    pub frames: usize,
+    pub audio_seconds: f64,
+}
+
 /// Where `recell stream` writes the poses.
 struct StreamOutputs {
     bvh: Option<PathBuf>,
     jsonl: Option<PathBuf>,
+}
+
+impl StreamOutputs {
+    /// Where the poses went, or that they went nowhere.
+    fn describe(&self) -> String {
+        let saved: Vec<String> = [&self.bvh, &self.jsonl]
+            .into_iter()
+            .flatten()
+            .map(|path| path.display().to_string())
+            .collect();
+        if saved.is_empty() {
+            "poses not saved (give --bvh FILE or --jsonl FILE to keep them)".into()
+        } else {
+            format!("poses saved to {}", saved.join(" and "))
+        }
+    }
+}
+
+/// `n` and the noun, plural unless one.
+fn count(n: u64, noun: &str) -> String {
+    if n == 1 {
+        format!("1 {noun}")
+    } else {
+        format!("{n} {noun}s")
+    }
 }
 
 /// Streams, with a status line every second, writes the outputs and prints
@@ -482,7 +523,7 @@ fn stream_and_save(
             let latency = status.latency.map_or(String::new(), |l| {
                 format!(", added latency {:.1} ms", l.as_secs_f64() * 1e3)
             });
-            eprintln!("{} frames{latency}", status.frames);
+            eprintln!("{}{latency}", count(status.frames, "frame"));
         }
     }))?;
     for warning in &streamed.warnings {
@@ -512,11 +553,19 @@ fn stream_and_save(
         _ => String::new(),
     };
     eprintln!(
-        "streamed {:.2} s of audio: {} frames, {} warning(s){latency}",
+        "streamed {:.2} s of audio: {}, {}{latency}",
         streamed.audio_seconds,
-        streamed.poses.len(),
-        streamed.warnings.len()
+        count(streamed.poses.len() as u64, "frame"),
+        count(streamed.warnings.len() as u64, "warning"),
     );
+    eprintln!("{}", outputs.describe());
+    if streamed.cut_short {
+        return Err(CutShort {
+            frames: streamed.poses.len(),
+            audio_seconds: streamed.audio_seconds,
+        }
+        .into());
+    }
     Ok(())
 }
 

@@ -4,11 +4,11 @@
 
 mod client;
 
-use std::io::{BufRead, BufReader, Read};
+use std::io::Read;
 use std::path::Path;
-use std::process::{Command, Stdio};
+use std::process::Command;
 
-use client::{Client, Closed, example, wav_bytes};
+use client::{Client, Closed, ServerProcess, example, wav_bytes};
 use serde_json::Value;
 
 const BINARY: &str = env!("CARGO_BIN_EXE_recell");
@@ -70,34 +70,16 @@ fn limits_are_read_from_the_environment_too() {
 
 #[tokio::test]
 async fn json_logs_carry_a_span_per_session_and_sigterm_drains() {
-    let mut server = Command::new(BINARY)
-        .args(["serve", "--addr", "127.0.0.1:0", "--log-format", "json"])
-        .stdout(Stdio::piped())
-        .stderr(Stdio::piped())
-        .spawn()
-        .unwrap();
-    let mut line = String::new();
-    BufReader::new(server.stdout.take().unwrap())
-        .read_line(&mut line)
-        .unwrap();
-    let url = line
-        .split_whitespace()
-        .find(|word| word.starts_with("ws://"))
-        .unwrap_or_else(|| panic!("no URL in {line:?}"))
-        .trim_end_matches(')')
-        .to_string();
-    let (mut session, ready) = Client::open(&url, example("start.json")).await;
+    let server = ServerProcess::start(&["--log-format", "json"]);
+    let (mut session, ready) = Client::open(&server.url, example("start.json")).await;
     session
         .send_audio(&wav_bytes("tests/data/speech/bobby.wav"))
         .await;
     session.send_example("end.json").await;
     assert_eq!(session.until_closed().await.closed, Closed::Code(1000));
 
-    let status = Command::new("kill")
-        .args(["-TERM", &server.id().to_string()])
-        .status()
-        .unwrap();
-    assert!(status.success());
+    server.signal("-TERM");
+    let mut server = server.child;
     assert!(server.wait().unwrap().success());
     let mut logs = String::new();
     server

@@ -132,17 +132,35 @@ pub async fn next(reader: &mut Reader) -> Option<Received> {
     None
 }
 
-/// Reads until `end`: passes every pose message on, returns the `end`
-/// message, or the error that ended the session.
+/// How a session reached its `end`.
+#[derive(Debug, Clone)]
+pub struct Ended {
+    /// The `end` message: frames sent, seconds of audio the server received.
+    pub end: Incoming,
+    /// The server was shutting down (`going_away`): it stopped reading the
+    /// audio and finished the poses of what it had, so the session covers
+    /// `end.audio_seconds`, possibly less than the client meant to send.
+    pub going_away: bool,
+}
+
+/// Reads until `end`: passes every pose and warning on, returns how the
+/// session ended, or the error that ended it.
 pub async fn receive_until_end(
     reader: &mut Reader,
     mut on_message: impl FnMut(Received, Instant),
-) -> Result<Incoming, ConnectionError> {
+) -> Result<Ended, ConnectionError> {
+    let mut going_away = false;
     while let Some(message) = next(reader).await {
         let arrived = Instant::now();
         match message {
-            Received::Json(end) if end.kind == "end" => return Ok(end),
+            Received::Json(end) if end.kind == "end" => return Ok(Ended { end, going_away }),
             Received::Json(error) if error.kind == "error" => return Err(error.into_error()),
+            Received::Json(warning)
+                if warning.kind == "warning" && warning.code.as_deref() == Some("going_away") =>
+            {
+                going_away = true;
+                on_message(Received::Json(warning), arrived);
+            }
             message => on_message(message, arrived),
         }
     }

@@ -60,6 +60,8 @@ struct SessionResult {
     tail_seconds: f64,
     error: Option<String>,
     rejected: bool,
+    /// Finished by a server shutdown (`going_away`) before its audio was all sent.
+    drained: bool,
 }
 
 /// The totals of a run.
@@ -70,6 +72,11 @@ pub struct LoadReport {
     pub completed: usize,
     /// Sessions refused (connection refused, HTTP error, `server_full`).
     pub rejected: usize,
+    /// Sessions a shutting-down server finished early (`going_away`, then
+    /// `end`): not failures; their expected frames are those of the audio the
+    /// server received.
+    #[serde(default)]
+    pub drained: usize,
     /// What went wrong, one line per failed or refused session.
     pub errors: Vec<String>,
     pub frames_expected: u64,
@@ -103,7 +110,7 @@ impl LoadReport {
         format!(
             "{} sessions x {:.0} s: p50 {:.1} ms, p90 {:.1} ms, p99 {:.1} ms, max {:.1} ms, \
              {} of {} live frames late (> 33 ms); {} received of {} ({} missing, {} duplicated); \
-             tail: {} frames, up to {:.0} ms after end; {} rejected, {} errors{}",
+             tail: {} frames, up to {:.0} ms after end; {} drained, {} rejected, {} errors{}",
             self.sessions,
             self.duration_seconds,
             self.p50_ms,
@@ -118,6 +125,7 @@ impl LoadReport {
             self.frames_duplicated,
             self.tail_frames,
             self.tail_max_ms,
+            self.drained,
             self.rejected,
             self.errors.len(),
             self.errors
@@ -192,9 +200,10 @@ fn report(plan: &LoadPlan, results: Vec<SessionResult>) -> LoadReport {
         duration_seconds: plan.duration.as_secs_f64(),
         completed: results
             .iter()
-            .filter(|r| r.error.is_none() && !r.rejected)
+            .filter(|r| r.error.is_none() && !r.rejected && !r.drained)
             .count(),
         rejected: results.iter().filter(|r| r.rejected).count(),
+        drained: results.iter().filter(|r| r.drained).count(),
         errors: results.iter().filter_map(|r| r.error.clone()).collect(),
         frames_expected: expected,
         frames_received: sum(|r| r.received),
@@ -262,13 +271,24 @@ async fn run_session(plan: &LoadPlan, progress: &Progress) -> SessionResult {
     .await;
     let ended = Instant::now();
     match received {
+        Ok(finished) if finished.going_away => {
+            // The server stopped reading: what it received is what counts.
+            sender.abort();
+            result.drained = true;
+            let received_seconds = finished.end.audio_seconds.unwrap_or_default();
+            result.expected_frames = (received_seconds * fps + 1e-9).floor() as u64;
+            result
+        }
         Ok(_) => {
             if let Ok(Ok(end_sent)) = sender.await {
                 result.tail_seconds = (ended - end_sent).as_secs_f64();
             }
             result
         }
-        Err(error) => failed(result, error),
+        Err(error) => {
+            sender.abort();
+            failed(result, error)
+        }
     }
 }
 

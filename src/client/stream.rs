@@ -62,6 +62,10 @@ pub struct Streamed {
     pub fps: f64,
     pub warnings: Vec<String>,
     pub audio_seconds: f64,
+    /// The server shut down during the stream (`going_away`): the poses
+    /// cover the `audio_seconds` it received, which may be less than the
+    /// audio there was to send.
+    pub cut_short: bool,
     /// Added latency of each live frame (real-time pace and live audio),
     /// seconds.
     pub latencies: Vec<f64>,
@@ -105,6 +109,7 @@ pub async fn stream(
         fps,
         warnings: Vec::new(),
         audio_seconds: 0.0,
+        cut_short: false,
         latencies: Vec::new(),
     };
     let mut problem = None;
@@ -131,16 +136,21 @@ pub async fn stream(
         Received::Json(_) => {}
     })
     .await;
-    // A session the server ended early leaves the sender waiting for audio.
-    if end.is_err() {
+    // A session the server ended early, or finished because it shut down,
+    // no longer reads the audio the sender still has.
+    let finished_early = end.as_ref().map_or(true, |ended| ended.going_away);
+    if finished_early {
         sender.abort();
     }
-    let end = end?;
+    let ended = end?;
     if let Some(problem) = problem {
         return Err(problem);
     }
-    sender.await.map_err(|_| ConnectionError::Closed)??;
-    streamed.audio_seconds = end.audio_seconds.unwrap_or_default();
+    if !finished_early {
+        sender.await.map_err(|_| ConnectionError::Closed)??;
+    }
+    streamed.audio_seconds = ended.end.audio_seconds.unwrap_or_default();
+    streamed.cut_short = ended.going_away;
     Ok(streamed)
 }
 

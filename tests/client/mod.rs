@@ -381,3 +381,45 @@ pub fn read_lines(path: &Path) -> Vec<String> {
         .map(str::to_string)
         .collect()
 }
+
+/// `recell serve` as a child process on a free port.
+pub struct ServerProcess {
+    pub child: std::process::Child,
+    /// `ws://127.0.0.1:PORT/v1/stream`
+    pub url: String,
+}
+
+impl ServerProcess {
+    /// Starts the binary with `args` after `serve --addr 127.0.0.1:0` and
+    /// reads the URL it prints once it serves; stderr is piped.
+    pub fn start(args: &[&str]) -> Self {
+        use std::io::BufRead;
+        let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_recell"))
+            .args(["serve", "--addr", "127.0.0.1:0"])
+            .args(args)
+            .stdout(std::process::Stdio::piped())
+            .stderr(std::process::Stdio::piped())
+            .spawn()
+            .unwrap();
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().unwrap())
+            .read_line(&mut line)
+            .unwrap();
+        let url = line
+            .split_whitespace()
+            .find(|word| word.starts_with("ws://"))
+            .unwrap_or_else(|| panic!("no URL in {line:?}"))
+            .trim_end_matches(')')
+            .to_string();
+        Self { child, url }
+    }
+
+    /// Sends `signal` (`-TERM`, `-INT`) to the server.
+    pub fn signal(&self, signal: &str) {
+        let status = std::process::Command::new("kill")
+            .args([signal, &self.child.id().to_string()])
+            .status()
+            .unwrap();
+        assert!(status.success());
+    }
+}
