@@ -183,9 +183,11 @@ pub enum Command {
             default_value = "ws://127.0.0.1:8080/v1/stream"
         )]
         url: String,
-        /// realtime: 20 ms of audio every 20 ms; asap: as fast as the server reads.
+        /// How fast the audio is sent. realtime: 20 ms of audio every 20 ms;
+        /// fastest: as fast as the server reads it. (Poses come as soon as
+        /// they are computed either way.)
         #[arg(long, value_enum, default_value = "realtime", conflicts_with = "mic")]
-        pace: crate::client::stream::Pace,
+        send_speed: crate::client::stream::SendSpeed,
         /// Write the poses as BVH on the server's skeleton.
         #[arg(long)]
         bvh: Option<PathBuf>,
@@ -299,7 +301,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             audio,
             words,
             url,
-            pace,
+            send_speed,
             bvh,
             jsonl,
             rotation,
@@ -326,7 +328,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             let plan = plan(pcm.sample_rate);
             let audio = Audio::Recording {
                 samples: pcm.samples,
-                pace,
+                speed: send_speed,
             };
             stream_and_save(&async_runtime()?, &plan, audio, &outputs)
         }

@@ -810,7 +810,7 @@ async fn recell_stream_writes_exactly_what_generate_writes() {
             .unwrap();
         assert!(status.success());
     }
-    for pace in ["realtime", "asap"] {
+    for speed in ["realtime", "fastest"] {
         let output = recell_stream(
             [
                 wav,
@@ -818,8 +818,8 @@ async fn recell_stream_writes_exactly_what_generate_writes() {
                 words,
                 "--url",
                 &server.url(),
-                "--pace",
-                pace,
+                "--send-speed",
+                speed,
                 "--rotation",
                 "quat_xyzw",
             ]
@@ -844,7 +844,7 @@ async fn recell_stream_writes_exactly_what_generate_writes() {
             let streamed = std::fs::read(path(streamed)).unwrap();
             assert!(
                 streamed == std::fs::read(path(generated)).unwrap(),
-                "{pace}: {generated} differs"
+                "{speed}: {generated} differs"
             );
         }
     }

@@ -25,13 +25,14 @@ use crate::motion::Skeleton;
 use crate::stream::{Pose, RotationFormat};
 use crate::text::WordSpan;
 
-/// How fast the audio goes out.
+/// How fast the client sends a recording's audio (the protocol's `pacing`,
+/// when the server releases poses, is another matter).
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
-pub enum Pace {
+pub enum SendSpeed {
     /// 20 ms of audio every 20 ms, as a live source would.
     Realtime,
     /// As fast as the server reads it.
-    Asap,
+    Fastest,
 }
 
 #[derive(Debug, Clone)]
@@ -48,7 +49,7 @@ pub struct StreamPlan {
 #[derive(Debug)]
 pub enum Audio {
     /// A whole recording, sent at `pace`.
-    Recording { samples: Vec<f32>, pace: Pace },
+    Recording { samples: Vec<f32>, speed: SendSpeed },
     /// Live audio, each chunk sent as it comes; the stream ends when the
     /// sending side closes.
     Live(mpsc::Receiver<Vec<f32>>),
@@ -162,14 +163,14 @@ fn start_sending(
     writer: Writer,
 ) -> (SendClock, JoinHandle<Result<(), ConnectionError>>) {
     match audio {
-        Audio::Recording { samples, pace } => {
+        Audio::Recording { samples, speed } => {
             let schedule = Schedule::new(sample_rate, samples.len(), CHUNK);
             let started = Instant::now();
-            let clock = match pace {
-                Pace::Realtime => SendClock::Schedule { schedule, started },
-                Pace::Asap => SendClock::Untimed,
+            let clock = match speed {
+                SendSpeed::Realtime => SendClock::Schedule { schedule, started },
+                SendSpeed::Fastest => SendClock::Untimed,
             };
-            let sender = send_recording(samples, pace, schedule, started, writer);
+            let sender = send_recording(samples, speed, schedule, started, writer);
             (clock, tokio::spawn(sender))
         }
         Audio::Live(chunks) => {
@@ -232,13 +233,13 @@ impl SendClock {
 /// Sends the recording (realtime: chunk k at k x 20 ms), then `end`.
 async fn send_recording(
     samples: Vec<f32>,
-    pace: Pace,
+    speed: SendSpeed,
     schedule: Schedule,
     started: Instant,
     mut writer: Writer,
 ) -> Result<(), ConnectionError> {
     for index in 0..schedule.chunks() {
-        if pace == Pace::Realtime {
+        if speed == SendSpeed::Realtime {
             sleep_until(schedule.due(started, index)).await;
         }
         send_samples(&mut writer, &samples[schedule.range(index)]).await?;

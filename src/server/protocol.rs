@@ -151,6 +151,16 @@ pub enum Pacing {
     Realtime,
 }
 
+impl Pacing {
+    /// The wire name, as `start` spells it.
+    pub fn name(self) -> &'static str {
+        match self {
+            Self::Asap => "asap",
+            Self::Realtime => "realtime",
+        }
+    }
+}
+
 /// The `start` message.
 #[derive(Debug, Clone, PartialEq, Deserialize)]
 #[serde(deny_unknown_fields)]

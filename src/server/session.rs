@@ -222,7 +222,7 @@ impl<'a> Connection<'a> {
         info!(
             sample_rate = start.sample_rate,
             channels = start.channels,
-            pacing = ?start.pacing,
+            pose_pacing = start.pacing.name(),
             transcript = start.transcript,
             "session started"
         );
