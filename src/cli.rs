@@ -443,8 +443,20 @@ fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
     init_logging(config.log_format);
     config.check().map_err(anyhow::Error::msg)?;
     let bundle = bundle_or_default(config.bundle.as_deref())?;
+    // Planning every graph for every batch size takes seconds: say so.
+    tracing::info!(
+        bundle = %bundle.display(),
+        batch_sizes = ?DEFAULT_BATCH_SIZES,
+        "loading the model and planning its graphs for each batch size"
+    );
+    let loading = std::time::Instant::now();
     let model = Arc::new(Model::load(&bundle, &DEFAULT_BATCH_SIZES)?);
     let name = model.bundle.name.clone();
+    tracing::info!(
+        model = %name,
+        seconds = format!("{:.1}", loading.elapsed().as_secs_f64()),
+        "model ready"
+    );
     if check {
         println!(
             "configuration OK; model {name:?} from {} loads",

@@ -1,6 +1,6 @@
 //! `recell serve` as a process: an installed copy finds the model beside
-//! itself, JSON logs carry one span per session, and SIGTERM drains and
-//! exits 0.
+//! itself, JSON logs say how long the model took to load and carry one span
+//! per session, and SIGTERM drains and exits 0.
 
 mod client;
 
@@ -105,4 +105,17 @@ async fn json_logs_carry_a_span_per_session_and_sigterm_drains() {
             .starts_with("127.0.0.1:")
     );
     assert!(lines.iter().any(|l| l["fields"]["message"] == "stopped"));
+    // The seconds of planning before the listener opens are not silent.
+    let ready = lines
+        .iter()
+        .find(|l| l["fields"]["message"] == "model ready")
+        .unwrap_or_else(|| panic!("no `model ready` in\n{logs}"));
+    assert!(
+        ready["fields"]["seconds"]
+            .as_str()
+            .unwrap()
+            .parse::<f64>()
+            .unwrap()
+            > 0.0
+    );
 }
