@@ -70,7 +70,7 @@ fn limits_are_read_from_the_environment_too() {
 
 #[tokio::test]
 async fn json_logs_carry_a_span_per_session_and_sigterm_drains() {
-    let server = ServerProcess::start(&["--log-format", "json"]);
+    let mut server = ServerProcess::start(&["--log-format", "json"]);
     let (mut session, ready) = Client::open(&server.url, example("start.json")).await;
     session
         .send_audio(&wav_bytes("tests/data/speech/bobby.wav"))
@@ -79,10 +79,10 @@ async fn json_logs_carry_a_span_per_session_and_sigterm_drains() {
     assert_eq!(session.until_closed().await.closed, Closed::Code(1000));
 
     server.signal("-TERM");
-    let mut server = server.child;
-    assert!(server.wait().unwrap().success());
+    assert!(server.exits_cleanly());
     let mut logs = String::new();
     server
+        .child
         .stderr
         .take()
         .unwrap()

@@ -46,7 +46,7 @@ fn shut_down_while(
 
 #[test]
 fn a_stream_cut_by_a_shutdown_saves_its_poses_and_exits_3() {
-    let server = ServerProcess::start(&[]);
+    let mut server = ServerProcess::start(&[]);
     let out = tempfile::tempdir().unwrap();
     let bvh = out.path().join("cut.bvh");
     let mut stream = Command::new(BINARY)
@@ -78,12 +78,12 @@ fn a_stream_cut_by_a_shutdown_saves_its_poses_and_exits_3() {
         (30..53 * 30).contains(&frames),
         "some poses, not the whole recording: {frames}"
     );
-    assert!(server_exits_cleanly(server));
+    assert!(server.exits_cleanly());
 }
 
 #[test]
 fn load_counts_sessions_a_shutdown_finished_as_drained() {
-    let server = ServerProcess::start(&[]);
+    let mut server = ServerProcess::start(&[]);
     let out = tempfile::tempdir().unwrap();
     let report_path = out.path().join("load.json");
     let mut load = Command::new(BINARY)
@@ -116,10 +116,5 @@ fn load_counts_sessions_a_shutdown_finished_as_drained() {
     let received = report["frames_received"].as_u64().unwrap();
     assert_eq!(received, report["frames_expected"].as_u64().unwrap());
     assert!(received > 0 && received < 3 * 60 * 30, "{report:#}");
-    assert!(server_exits_cleanly(server));
-}
-
-fn server_exits_cleanly(server: ServerProcess) -> bool {
-    let mut child = server.child;
-    child.wait().unwrap().success()
+    assert!(server.exits_cleanly());
 }

@@ -73,8 +73,8 @@ pub struct LoadReport {
     /// Sessions refused (connection refused, HTTP error, `server_full`).
     pub rejected: usize,
     /// Sessions a shutting-down server finished early (`going_away`, then
-    /// `end`): not failures; their expected frames are those of the audio the
-    /// server received.
+    /// `end`): not failures; their expected frames are the ones `end` says
+    /// were sent for the audio the server received.
     #[serde(default)]
     pub drained: usize,
     /// What went wrong, one line per failed or refused session.
@@ -272,11 +272,11 @@ async fn run_session(plan: &LoadPlan, progress: &Progress) -> SessionResult {
     let ended = Instant::now();
     match received {
         Ok(finished) if finished.going_away => {
-            // The server stopped reading: what it received is what counts.
+            // The server stopped reading: the frames it says it sent for the
+            // audio it received are what must have arrived, each once.
             sender.abort();
             result.drained = true;
-            let received_seconds = finished.end.audio_seconds.unwrap_or_default();
-            result.expected_frames = (received_seconds * fps + 1e-9).floor() as u64;
+            result.expected_frames = finished.end.frames.unwrap_or_default();
             result
         }
         Ok(_) => {

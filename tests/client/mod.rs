@@ -382,7 +382,8 @@ pub fn read_lines(path: &Path) -> Vec<String> {
         .collect()
 }
 
-/// `recell serve` as a child process on a free port.
+/// `recell serve` as a child process on a free port; killed when dropped
+/// (a failing test leaves no server behind).
 pub struct ServerProcess {
     pub child: std::process::Child,
     /// `ws://127.0.0.1:PORT/v1/stream`
@@ -421,5 +422,17 @@ impl ServerProcess {
             .status()
             .unwrap();
         assert!(status.success());
+    }
+
+    /// Waits for the server to exit; whether it exited with status 0.
+    pub fn exits_cleanly(&mut self) -> bool {
+        self.child.wait().unwrap().success()
+    }
+}
+
+impl Drop for ServerProcess {
+    fn drop(&mut self) {
+        let _ = self.child.kill();
+        let _ = self.child.wait();
     }
 }
