@@ -4,11 +4,8 @@ speaker's transcript and the motion that goes with it.
 A clip is the target speaker talking in turns of one to three sentences,
 with pauses and silences of varied length; in some clips a partner (another
 voice, quieter, never in the transcript) takes turns too, and the target
-speaker listens. Augmentation, so that real microphones are not a new world to
-the model: level changes per sentence, the whole clip heard at a level drawn
-over 20 dB (the motion follows the speech as if at one reference level, so a
-quieter microphone does not mean a stiller speaker), background noise down to
-10 dB below the speech, room reverberation, band-limiting to 8 kHz.
+speaker listens. Augmentation: level changes per sentence, background noise,
+band-limiting to 8 kHz.
 """
 
 from __future__ import annotations
@@ -17,7 +14,7 @@ from dataclasses import dataclass, field
 from math import gcd
 
 import numpy as np
-from scipy.signal import butter, fftconvolve, resample_poly, sosfiltfilt
+from scipy.signal import butter, resample_poly, sosfiltfilt
 
 from .motion import FPS, Skeleton, animate
 from .prosody import SpokenWord
@@ -25,7 +22,6 @@ from .sentences import SentenceMaker
 from .tts import ESPEAK_VOICES, FESTIVAL_VOICES, FLITE_VOICES, Synthesizer, Voice
 
 SAMPLE_RATE = 44100  # as the GENEA 2022 recordings
-MOTION_REFERENCE_DB = -19.0  # the speaker's voiced RMS, dBFS, at which the motion reads the loudness
 
 
 @dataclass
@@ -34,11 +30,7 @@ class ClipPlan:
 
     clip_seconds: tuple[float, float] = (40.0, 80.0)
     partner_share: float = 0.5  # share of clips with a conversation partner
-    speech_level_db: tuple[float, float] = (-34.0, -14.0)  # the speaker's voiced RMS in the mix, dBFS
-    noise_share: float = 0.8
-    noise_snr_db: tuple[float, float] = (10.0, 40.0)  # below the speaker's voiced RMS
-    reverb_share: float = 0.5
-    reverb_seconds: tuple[float, float] = (0.2, 0.7)  # RT60
+    noise_share: float = 0.6
     band_limit_share: float = 0.3
 
 
@@ -92,16 +84,6 @@ def noise(rng: np.random.Generator, length: int) -> np.ndarray:
     return shaped / rms(shaped)
 
 
-def reverberate(rng: np.random.Generator, samples: np.ndarray, rt60: float) -> np.ndarray:
-    """A room: the direct sound plus an exponentially decaying noise tail (60 dB down after
-    rt60 seconds) 6-14 dB below it, at the same RMS as the dry sound."""
-    t = np.arange(int(rt60 * SAMPLE_RATE)) / SAMPLE_RATE
-    tail = rng.standard_normal(len(t)) * np.exp(-6.9 * t / rt60)
-    response = np.concatenate([[1.0], tail / np.sqrt(np.sum(tail**2)) * 10 ** (-rng.uniform(6.0, 14.0) / 20)])
-    wet = fftconvolve(samples, response)[: len(samples)]
-    return wet * rms(samples) / rms(wet)
-
-
 def frame_rms(samples: np.ndarray, rate: int, frames: int) -> np.ndarray:
     """RMS of each motion frame's share of the samples (zeros past the end)."""
     hop = rate // FPS
@@ -119,7 +101,7 @@ class Conversation:
     """A clip's speech: the mixed audio, the loudness of the speaker's own track and who said what."""
 
     audio: np.ndarray  # float32 at SAMPLE_RATE
-    speaker_level_db: np.ndarray  # per motion frame, as if the speaker were at MOTION_REFERENCE_DB
+    speaker_level_db: np.ndarray  # per motion frame
     speaker_words: list[SpokenWord]
     partner_words: list[SpokenWord]
     info: dict
@@ -164,24 +146,13 @@ def converse(rng: np.random.Generator, synth: Synthesizer, plan: ClipPlan) -> Co
         end = min(length, at + len(samples))
         track[at:end] += samples[: end - at]
 
-    frames = int(seconds * FPS)
-    voiced_rms = rms(own[own != 0]) if np.any(own) else 1.0
-    own_level = level_db(own * 10 ** (MOTION_REFERENCE_DB / 20) / voiced_rms, SAMPLE_RATE, frames)
-    heard_db = rng.uniform(*plan.speech_level_db)
-    speech_rms = 10 ** (heard_db / 20)
-    mix = (own + other) * speech_rms / voiced_rms
-    info = {
-        "speaker": speaker.label(),
-        "partner": partner.label() if partner else None,
-        "level_dbfs": round(heard_db, 1),
-    }
-    if rng.random() < plan.reverb_share:
-        rt60 = rng.uniform(*plan.reverb_seconds)
-        mix = reverberate(rng, mix, rt60)
-        info["reverb_rt60_s"] = round(rt60, 2)
+    level = 10 ** (rng.uniform(-22.0, -16.0) / 20) / rms(own[own != 0] if np.any(own) else own)
+    own, other = own * level, other * level
+    mix = own + other
+    info = {"speaker": speaker.label(), "partner": partner.label() if partner else None}
     if rng.random() < plan.noise_share:
-        snr = rng.uniform(*plan.noise_snr_db)
-        mix += noise(rng, length) * speech_rms * 10 ** (-snr / 20)
+        snr = rng.uniform(15.0, 40.0)
+        mix += noise(rng, length) * rms(own[own != 0]) * 10 ** (-snr / 20)
         info["noise_snr_db"] = round(snr, 1)
     if rng.random() < plan.band_limit_share:
         mix = sosfiltfilt(butter(8, 8000, fs=SAMPLE_RATE, output="sos"), mix)
@@ -189,7 +160,10 @@ def converse(rng: np.random.Generator, synth: Synthesizer, plan: ClipPlan) -> Co
     peak = np.max(np.abs(mix))
     if peak > 0.99:
         mix *= 0.99 / peak
+        own *= 0.99 / peak
 
+    frames = int(seconds * FPS)
     info["speaker_speech_seconds"] = round(sum(w.end - w.start for w in speaker_words), 2)
     info["partner_speech_seconds"] = round(sum(w.end - w.start for w in partner_words), 2)
+    own_level = level_db(own, SAMPLE_RATE, frames)
     return Conversation(mix.astype(np.float32), own_level, speaker_words, partner_words, info)

@@ -148,17 +148,13 @@ HOLD_SECONDS = 0.3  # a gesture is held this long past its phrase's last word
 RETRACT_GAP = 0.9  # seconds: a shorter pause to the next unit keeps the hands up
 STROKE = np.array([-6.0, -4.0, 0.0, -20.0, 15.0])  # a beat in the five arm deltas of `gesture_pose`
 MIN_UNIT_SECONDS = 0.4  # shorter phrases get a nod, not a gesture
-CURL_DEGREES = 60.0  # the largest rest bend of a finger joint is about this, per unit of curl
 
 
 def transition_seconds(start: np.ndarray, end: np.ndarray) -> float:
     """How long a preparation or retraction takes: joints travel at ARRIVAL_SPEED on average
-    (a minimum-jerk peak of 1.9 times that), never faster than 0.45 s. Knot values hold the five
-    arm deltas in degrees, then the finger curls, of which one unit turns a knuckle by up to
-    CURL_DEGREES."""
-    arm = np.max(np.abs(end[:5] - start[:5]))
-    fingers = np.max(np.abs(end[5 : 5 + len(FINGERS)] - start[5 : 5 + len(FINGERS)])) * CURL_DEGREES
-    return max(0.45, float(max(arm, fingers)) / ARRIVAL_SPEED)
+    (a minimum-jerk peak of 1.9 times that), never faster than 0.45 s."""
+    degrees = float(np.max(np.abs(end[:5] - start[:5])))
+    return max(0.45, degrees / ARRIVAL_SPEED)
 
 
 HAND_SHAPES = {
@@ -241,14 +237,14 @@ class Animator:
         noise = smooth_noise(self.rng, self.frames, 6.0, dims=3)
         roll, yaw, pitch = 1.6 * s * noise[:, 0], 2.5 * s * noise[:, 1], 0.8 * s * noise[:, 2]
         self.add("b_root", Z, roll)
+        self.add("b_root", Y, yaw)
         self.add("b_root", X, pitch)
-        # The legs take the pelvis roll and pitch back, so the feet stay planted; the turn is the
-        # torso's alone (a turning pelvis would swing the feet round).
+        # The legs take the pelvis roll and pitch back, so the feet stay planted.
         for leg in ["b_l_upleg", "b_r_upleg"]:
             self.add(leg, Z, -roll)
             self.add(leg, X, -pitch)
         self.add("b_spine0", Z, -0.6 * roll)
-        self.add("b_spine0", Y, 0.6 * yaw)
+        self.add("b_spine1", Y, -0.4 * yaw)
 
     def torso_lean(self, speaking: np.ndarray) -> None:
         lean = self.style.lean * gaussian_filter1d(speaking, 0.6 * FPS)
