@@ -169,7 +169,6 @@ class Run {
     this.startedAt = null;
     this.delaySeconds = 0;
     this.fps = 30;
-    this.audioSeconds = 0;
     this.ending = false;
     this.closed = null; // why the stream closed, once it has
   }
@@ -276,7 +275,6 @@ function listen(current) {
       case 'audio':
         meter.show(data.level);
         data.loudness.forEach(([frame, db]) => chart.addLoudness(frame, db));
-        current.audioSeconds = data.seconds;
         return undefined;
       case 'warning':
         return say('warning', `${data.warning.code}: ${data.warning.message}`);

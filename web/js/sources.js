@@ -5,7 +5,7 @@
 // unchanged, so the poses equal `recell generate`'s; any other format decoded
 // by WebAudio), sent at real-time pace and played back delayed.
 
-export const CHUNK_SECONDS = 0.02;
+const CHUNK_SECONDS = 0.02;
 
 export class SourceError extends Error {}
 

@@ -54,7 +54,7 @@ function sendAudio(bytes) {
     started = true;
     post({ type: 'started', at: epoch() });
   }
-  post({ type: 'audio', level: decibels(samples), loudness: loudness.add(samples), seconds: timeline.audioSeconds });
+  post({ type: 'audio', level: decibels(samples), loudness: loudness.add(samples) });
 }
 
 function endInput() {
