@@ -7,10 +7,13 @@
 // (default: target/browser-artifacts).
 //
 //   cd tests/browser && npm ci && RECELL_BIN=../../target/debug/recell npm test
+//
+// RECELL_BIN is resolved from the directory the tests are started in. Every
+// test, and the server start, has a time limit, so a hang fails with a message.
 
 import assert from 'node:assert/strict';
 import { spawn, execFileSync } from 'node:child_process';
-import { mkdirSync, mkdtempSync, readFileSync, rmSync, writeFileSync } from 'node:fs';
+import { existsSync, mkdirSync, mkdtempSync, readFileSync, rmSync, writeFileSync } from 'node:fs';
 import { createServer } from 'node:http';
 import { tmpdir } from 'node:os';
 import { dirname, join, resolve } from 'node:path';
@@ -21,12 +24,16 @@ import { PNG } from 'pngjs';
 
 const here = dirname(fileURLToPath(import.meta.url));
 const root = resolve(here, '../..');
-const recell = resolve(root, process.env.RECELL_BIN ?? 'target/debug/recell');
+const recell = process.env.RECELL_BIN ? resolve(process.env.RECELL_BIN) : resolve(root, 'target/debug/recell');
 const artifacts = resolve(root, process.env.BROWSER_ARTIFACTS ?? 'target/browser-artifacts');
 const microphoneWav = resolve(root, 'web/samples/acoustic_corpus.wav');
 const mary = resolve(root, 'tests/data/speech/mary.wav');
 const maryWords = resolve(root, 'tests/data/speech/mary.TextGrid');
 const WAIT = { timeout: 60_000 };
+const LIMIT = { timeout: 240_000 }; // for each test and hook: its waits plus a server start or two
+const SERVER_START_LIMIT_MS = 90_000;
+
+if (!existsSync(recell)) throw new Error(`no recell binary at ${recell} (set RECELL_BIN, or build it with cargo build)`);
 
 mkdirSync(artifacts, { recursive: true });
 
@@ -36,13 +43,25 @@ function serve(...flags) {
   let log = '';
   child.stderr.on('data', (chunk) => (log += chunk));
   return new Promise((resolvePromise, reject) => {
+    const fail = (why) => {
+      clearTimeout(limit);
+      child.kill('SIGKILL');
+      reject(new Error(`recell serve ${why}:\n${log}`));
+    };
+    const limit = setTimeout(() => fail(`printed no address within ${SERVER_START_LIMIT_MS / 1000} s`), SERVER_START_LIMIT_MS);
     let out = '';
     child.stdout.on('data', (chunk) => {
       out += chunk;
       const match = out.match(/at (http:\/\/[^/\s]+)\//);
-      if (match) resolvePromise({ child, url: match[1], log: () => log });
+      if (match) {
+        clearTimeout(limit);
+        child.off('exit', exited);
+        resolvePromise({ child, url: match[1], log: () => log });
+      }
     });
-    child.on('exit', (code) => reject(new Error(`recell serve exited (${code}) before serving:\n${log}`)));
+    const exited = (code) => fail(`exited (${code}) before serving`);
+    child.on('error', (error) => fail(`could not be started (${recell}): ${error.message}`));
+    child.on('exit', exited);
   });
 }
 
@@ -101,13 +120,13 @@ before(async () => {
     ],
   });
   shared = await starting;
-});
+}, LIMIT);
 
 after(async () => {
   await browser?.close();
   if (shared) await stopServer(shared);
   rmSync(profile, { recursive: true, force: true });
-});
+}, LIMIT);
 
 /** A page of the demo, with everything it reports as an error collected. */
 async function openDemo(url) {
@@ -156,7 +175,7 @@ function motion(text) {
   return lines.slice(first).map((line) => line.trim().split(/\s+/).map(Number));
 }
 
-test('the microphone streams and the figure gestures, with no error on the page', async () => {
+test('the microphone streams and the figure gestures, with no error on the page', LIMIT, async () => {
   const { page, problems } = await openDemo(shared.url);
   await page.click('#start');
   await waitForFrames(page, 150);
@@ -191,7 +210,7 @@ test('the microphone streams and the figure gestures, with no error on the page'
   await page.close();
 });
 
-test('a WAV from the file input gets exactly the frames of `recell generate`, and downloads as a BVH', async () => {
+test('a WAV from the file input gets exactly the frames of `recell generate`, and downloads as a BVH', LIMIT, async () => {
   const scratch = mkdtempSync(join(tmpdir(), 'recell-browser-'));
   try {
     const { page, problems } = await openDemo(shared.url);
@@ -233,7 +252,7 @@ test('a WAV from the file input gets exactly the frames of `recell generate`, an
   }
 });
 
-test('a denied microphone is named, and the page stays usable', async () => {
+test('a denied microphone is named, and the page stays usable', LIMIT, async () => {
   // A (fake) microphone, but no fake permission prompt: headless Chromium answers it with a denial.
   const denying = await chromium.launch({ ...CHROMIUM, args: [...CHROMIUM.args, '--use-fake-device-for-media-stream'] });
   try {
@@ -249,7 +268,7 @@ test('a denied microphone is named, and the page stays usable', async () => {
   }
 });
 
-test('a wrong API key is named, and the right one then streams', async () => {
+test('a wrong API key is named, and the right one then streams', LIMIT, async () => {
   const server = await serve('--api-keys', 'opensesame');
   try {
     const { page } = await openDemo(server.url);
@@ -270,7 +289,7 @@ test('a wrong API key is named, and the right one then streams', async () => {
   }
 });
 
-test('a full server says server_full, and the page streams once a slot is free', async () => {
+test('a full server says server_full, and the page streams once a slot is free', LIMIT, async () => {
   const server = await serve('--max-sessions', '1');
   try {
     const first = await openDemo(server.url);
@@ -294,7 +313,7 @@ test('a full server says server_full, and the page streams once a slot is free',
   }
 });
 
-test('a server stopped mid-stream is reported, the poses kept, and the page stays usable', async () => {
+test('a server stopped mid-stream is reported, the poses kept, and the page stays usable', LIMIT, async () => {
   const server = await serve();
   const { page } = await openDemo(server.url);
   await page.click('#start');
@@ -313,7 +332,7 @@ test('a server stopped mid-stream is reported, the poses kept, and the page stay
   await page.close();
 });
 
-test('the page from a static server plays the sample through recell on another origin, on a narrow window, from the keyboard', async () => {
+test('the page from a static server plays the sample through recell on another origin, on a narrow window, from the keyboard', LIMIT, async () => {
   const web = await staticServer();
   const server = await serve('--allowed-origins', web.url);
   try {
