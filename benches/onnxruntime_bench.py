@@ -21,11 +21,13 @@ import time
 from pathlib import Path
 
 import numpy as np
+import onnx
 import onnxruntime
 import torch
 from torch import nn
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "training"))
+from recell_train.export import onnx_graph
 from recell_train.models import FUTURE, HALF, PAST
 from recell_train.reference import Trained
 
@@ -80,15 +82,8 @@ def row(label: str, batch: int, samples: np.ndarray, fps: float) -> str:
 def naive_graph(trained: Trained, out: Path, width: int) -> Path:
     module = NaiveStep(trained).eval()
     path = out / "naive_step.onnx"
-    torch.onnx.export(
-        module,
-        (torch.zeros(1, WINDOW, width), torch.zeros(1, trained.recell.latent)),
-        str(path),
-        input_names=["window", "previous"],
-        output_names=["latent"],
-        opset_version=17,
-        dynamo=False,
-    )
+    examples = (torch.zeros(1, WINDOW, width), torch.zeros(1, trained.recell.latent))
+    onnx.save(onnx_graph(module, examples, ["window", "previous"], ["latent"]), path)
     return path
 
 

@@ -23,9 +23,12 @@ processing (schema: training/bundle.schema.json), vocab.json for
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
+import logging
 import shutil
 import sys
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -41,6 +44,7 @@ from recell_train.recell import RecellError
 from recell_train.reference import SMOOTHING_ORDER, SMOOTHING_WINDOW, Trained, overlap_average
 
 BUNDLE_FORMAT_VERSION = 1
+OPSET = 18  # the oldest opset the torch.export-based exporter writes
 RECURRENT_OPS = {"GRU", "LSTM", "RNN", "Loop", "Scan"}
 PARITY_TOLERANCE = 1e-5  # any graph against its PyTorch module, given the same inputs
 FREE_RUNNING_TOLERANCE = 1e-3  # the whole auto-regressive loop, each side on its own outputs
@@ -117,6 +121,59 @@ def _graph_spec(file: str, inputs: list[tuple[str, list]], outputs: list[tuple[s
     }
 
 
+def onnx_graph(module: nn.Module, examples: tuple, names_in: list[str], names_out: list[str]) -> onnx.ModelProto:
+    """`module` as one self-contained ONNX graph with a dynamic first (batch) axis on every input,
+    from PyTorch's supported torch.export-based exporter, made loadable by tract 0.23."""
+    batch = torch.export.Dim("batch")
+    with warnings.catch_warnings(), _quiet_logger("torch.onnx._internal.exporter._registration"):
+        # None is about these graphs: every input shares the one batch axis, as intended (the
+        # exporter says its name "will not be used" from the second input on); PyTorch's own
+        # tracing of nn.GRU calls a function PyTorch deprecates; torchvision's ops, which no
+        # graph here uses, are not registered.
+        warnings.filterwarnings("ignore", message=r".*axis name: batch will not be used", category=UserWarning)
+        warnings.filterwarnings("ignore", message=r"_check_is_size will be removed", category=FutureWarning)
+        warnings.filterwarnings("ignore", message=r"The tensor attributes .*_flat_weights", category=UserWarning)
+        program = torch.onnx.export(
+            module,
+            examples,
+            input_names=names_in,
+            output_names=names_out,
+            dynamic_shapes=tuple({0: batch} for _ in examples),
+            opset_version=OPSET,
+            dynamo=True,
+            external_data=False,
+            verbose=False,
+        )
+    graph = program.model_proto
+    _spell_out_for_tract(graph)
+    return graph
+
+
+@contextlib.contextmanager
+def _quiet_logger(name: str):
+    """Only errors from the logger `name` while the block runs."""
+    logger = logging.getLogger(name)
+    level = logger.level
+    logger.setLevel(logging.ERROR)
+    try:
+        yield
+    finally:
+        logger.setLevel(level)
+
+
+def _spell_out_for_tract(graph: onnx.ModelProto) -> None:
+    """Two things the exporter leaves implicit that tract 0.23 reads differently (both seen as
+    load errors in tract): a ConstantOfShape without a `value` is float32 zero by the ONNX spec,
+    which tract takes for float64; and the shapes recorded for intermediate values name the
+    batch symbol in a way tract cannot unify with a concrete batch size, so they are dropped
+    (tract infers every intermediate shape itself)."""
+    for node in graph.graph.node:
+        if node.op_type == "ConstantOfShape" and not node.attribute:
+            zero = onnx.numpy_helper.from_array(np.zeros(1, np.float32))
+            node.attribute.append(onnx.helper.make_attribute("value", zero))
+    del graph.graph.value_info[:]
+
+
 def export_graphs(trained: Trained, out: Path) -> dict:
     width = trained.weights["feature_width"]
     gates = 3 * trained.recell.gru_forward.hidden_size  # one GRU's input projection
@@ -142,16 +199,7 @@ def export_graphs(trained: Trained, out: Path) -> dict:
         examples = tuple(torch.zeros(2, *s["shape"][1:]) for s in spec["inputs"])
         names_in = [s["name"] for s in spec["inputs"]]
         names_out = [s["name"] for s in spec["outputs"]]
-        torch.onnx.export(
-            modules[name].eval(),
-            examples,
-            str(out / spec["file"]),
-            input_names=names_in,
-            output_names=names_out,
-            dynamic_axes={n: {0: "batch"} for n in names_in + names_out},
-            opset_version=17,
-            dynamo=False,
-        )
+        onnx.save(onnx_graph(modules[name].eval(), examples, names_in, names_out), out / spec["file"])
     recurrent = [n.op_type for n in onnx.load(str(out / "step.onnx")).graph.node if n.op_type in RECURRENT_OPS]
     if recurrent:
         raise DataError(f"step.onnx holds recurrent ops {recurrent}; the recurrence should be written out")

@@ -11,8 +11,11 @@ Run from the project root:
 import argparse
 from pathlib import Path
 
+import onnx
 import torch
 from torch import nn
+
+from recell_train.export import onnx_graph
 
 
 class LastState(nn.Module):
@@ -31,16 +34,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.manual_seed(0)
     args.out.mkdir(parents=True, exist_ok=True)
-    torch.onnx.export(
-        LastState().eval(),
-        (torch.zeros(2, 5, 4),),
-        str(args.out / "gru.onnx"),
-        input_names=["x"],
-        output_names=["h"],
-        dynamic_axes={"x": {0: "batch"}, "h": {0: "batch"}},
-        opset_version=17,
-        dynamo=False,
-    )
+    graph = onnx_graph(LastState().eval(), (torch.zeros(2, 5, 4),), ["x"], ["h"])
+    onnx.save(graph, args.out / "gru.onnx")
 
 
 if __name__ == "__main__":
