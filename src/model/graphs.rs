@@ -213,11 +213,12 @@ impl GraphRunner {
         out: &mut Vec<f32>,
     ) -> Result<(), ModelError> {
         let graph = self.graph.clone();
-        debug_assert!(
+        assert!(
             inputs
                 .iter()
                 .zip(&graph.input_rows)
-                .all(|(i, &r)| i.len() == rows * r)
+                .all(|(i, &r)| i.len() == rows * r),
+            "every input holds {rows} rows"
         );
         let largest = graph.plans.last().expect("a graph has plans").batch;
         let mut done = 0;

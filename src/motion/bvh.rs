@@ -234,8 +234,7 @@ impl<'a> HierarchyParser<'a> {
     /// The joint name: every token left on the keyword's line.
     fn joint_name(&mut self, keyword_line: usize) -> Result<String, SyntaxError> {
         let mut parts = Vec::new();
-        while let Some((line, token)) = self.peek().filter(|(line, _)| *line == keyword_line) {
-            debug_assert_eq!(line, keyword_line);
+        while let Some((_, token)) = self.peek().filter(|(line, _)| *line == keyword_line) {
             parts.push(token);
             self.next += 1;
         }

@@ -75,7 +75,7 @@ impl PoseCodec {
     /// One frame of the auto-encoder's [0, 1] space -> full pose features.
     /// Computed in double precision, as training's numpy codec does.
     pub fn decode(&self, unit: &[f64], out: &mut [f32]) {
-        debug_assert_eq!(unit.len(), self.kept.len());
+        assert_eq!(unit.len(), self.kept.len(), "one value per kept channel");
         for (o, &c) in out.iter_mut().zip(&self.constants) {
             *o = c as f32;
         }

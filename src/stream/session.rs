@@ -438,7 +438,7 @@ impl Session {
 
     /// Takes the latent of the step in flight and its decoded poses.
     pub fn complete_step(&mut self, latent: &[f32], decoded: &[f32]) {
-        debug_assert!(self.step_in_flight);
+        assert!(self.step_in_flight, "a step was begun");
         self.step_in_flight = false;
         self.previous_latent.copy_from_slice(latent);
         self.next_step += 1;

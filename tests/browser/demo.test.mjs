@@ -6,7 +6,7 @@
 // server talking to recell on another origin. Screenshots go to $BROWSER_ARTIFACTS
 // (default: target/browser-artifacts).
 //
-//   cd tests/browser && npm ci && RECELL_BIN=../../target/debug/recell npm test
+//   cd tests/browser && npm ci && RECELL_BIN=../../target/release/recell npm test
 //
 // RECELL_BIN is resolved from the directory the tests are started in. Every
 // test, and the server start, has a time limit, so a hang fails with a message.
@@ -24,7 +24,7 @@ import { PNG } from 'pngjs';
 
 const here = dirname(fileURLToPath(import.meta.url));
 const root = resolve(here, '../..');
-const recell = process.env.RECELL_BIN ? resolve(process.env.RECELL_BIN) : resolve(root, 'target/debug/recell');
+const recell = process.env.RECELL_BIN ? resolve(process.env.RECELL_BIN) : resolve(root, 'target/release/recell');
 const artifacts = resolve(root, process.env.BROWSER_ARTIFACTS ?? 'target/browser-artifacts');
 const microphoneWav = resolve(root, 'web/samples/acoustic_corpus.wav');
 const mary = resolve(root, 'tests/data/speech/mary.wav');
@@ -33,7 +33,7 @@ const WAIT = { timeout: 60_000 };
 const LIMIT = { timeout: 240_000 }; // for each test and hook: its waits plus a server start or two
 const SERVER_START_LIMIT_MS = 90_000;
 
-if (!existsSync(recell)) throw new Error(`no recell binary at ${recell} (set RECELL_BIN, or build it with cargo build)`);
+if (!existsSync(recell)) throw new Error(`no recell binary at ${recell} (set RECELL_BIN, or build it with cargo build --release)`);
 
 mkdirSync(artifacts, { recursive: true });
 
