@@ -56,6 +56,7 @@ from recell_train.infer import speech_features, write_bvh
 from recell_train.reference import Trained, generate
 from recell_train.synth.corpus import level_db
 from recell_train.synth.motion import FPS
+from recell_train.synth.prosody import speech_threshold
 
 UPPER_BODY = [
     "b_spine0",
@@ -166,8 +167,7 @@ def talking(level: np.ndarray) -> np.ndarray:
     """(frames,) True where someone speaks, from the loudness envelope alone: within 30 dB of the
     recording's loud level and 10 dB above its noise floor."""
     envelope = np.convolve(level, np.ones(5) / 5, mode="same")
-    threshold = max(np.percentile(envelope, 10) + 10.0, np.percentile(envelope, 95) - 30.0)
-    return bridged(envelope > threshold)
+    return bridged(envelope > speech_threshold(envelope, 10.0, 30.0))
 
 
 def in_words(features: np.ndarray, text_columns: list[int]) -> np.ndarray:

@@ -31,10 +31,7 @@ def speech_features(bundle: Path, audio: Path, words: Path | None) -> np.ndarray
         if words is not None:
             args += ["--words", words]
         recell.run(*args)
-        features = add_transcript_flag(np.load(out))
-    if words is None:
-        features[:, -1] = 0.0
-    return features
+        return add_transcript_flag(np.load(out), supplied=words is not None)
 
 
 def write_bvh(bundle: Path, poses: np.ndarray, output: Path) -> None:

@@ -67,9 +67,16 @@ class TrainConfig:
         return cls(**values)
 
 
-def add_transcript_flag(speech: np.ndarray) -> np.ndarray:
-    """The model's input: speech features plus a column saying a transcript is supplied (1)."""
-    return np.concatenate([speech, np.ones((len(speech), 1), np.float32)], axis=1)
+def add_transcript_flag(speech: np.ndarray, supplied: bool = True) -> np.ndarray:
+    """The model's input: speech features plus a column saying whether a transcript is supplied (1) or not (0)."""
+    flag = np.full((len(speech), 1), 1.0 if supplied else 0.0, np.float32)
+    return np.concatenate([speech, flag], axis=1)
+
+
+def model_input(clip: data_module.ClipArrays, mfcc_columns: int) -> np.ndarray:
+    """A training clip's features with the transcript flag: a clip whose transcript has no words has
+    none (the synthetic corpus's real-voice clips), so its flag is 0 throughout; else 1."""
+    return add_transcript_flag(clip.speech, supplied=bool(np.any(clip.speech[:, mfcc_columns:])))
 
 
 def triples(unit_poses: np.ndarray) -> np.ndarray:
@@ -208,7 +215,7 @@ class Run:
         for clip in self.corpus.split(split):
             if len(clip.speech) - 2 < length:
                 continue
-            padded = np.pad(add_transcript_flag(clip.speech), ((PAST, FUTURE + 2), (0, 0)))
+            padded = np.pad(model_input(clip, self.corpus.mfcc_columns), ((PAST, FUTURE + 2), (0, 0)))
             features.append(torch.from_numpy(padded))
             latents.append(self.latents(clip))
             count = len(latents[-1])

@@ -1,11 +1,14 @@
-"""Shared fixtures: the GENEA skeleton and a tiny synthetic corpus made once."""
+"""Shared fixtures: the GENEA skeleton, a tiny synthetic corpus made once, and
+where a real recording's transcript has words."""
 
 from __future__ import annotations
 
 from pathlib import Path
 
+import numpy as np
 import pytest
 
+from recell_train import recell
 from recell_train.synth.__main__ import DEFAULT_SKELETON
 from recell_train.synth.__main__ import main as synth_main
 
@@ -24,6 +27,7 @@ def make_tiny_corpus(out: Path, skeleton: Path, jobs: int) -> Path:
         "--val-fraction": 0.34,
         "--jobs": jobs,
         "--seed": 7,
+        "--real-share": 0.34,  # the first training clip: a real voice speaks, with no transcript
         "--skeleton": skeleton,
     }
     synth_main([str(part) for pair in arguments.items() for part in pair] + ["--clip-seconds", "12", "16"])
@@ -38,3 +42,16 @@ def tiny_corpus_maker(skeleton_path):
 @pytest.fixture(scope="session")
 def tiny_corpus(tmp_path_factory, tiny_corpus_maker) -> Path:
     return tiny_corpus_maker(tmp_path_factory.mktemp("corpus"))
+
+
+ROOT = Path(__file__).resolve().parents[2]
+MFCC_COLUMNS = 26
+
+
+def frames_in_words(wav: Path, transcript: Path, scratch: Path) -> np.ndarray:
+    """(frames,) True at 30 fps inside the transcript's words, as `recell features` spreads them
+    over the text columns."""
+    features = scratch / f"{wav.stem}-features.npy"
+    vocab = ROOT / "models" / "default" / "vocab.json"
+    recell.run("features", wav, "--vocab", vocab, "--words", transcript, "-o", features)
+    return np.load(features)[:, MFCC_COLUMNS:].any(axis=1)

@@ -4,18 +4,14 @@ talking detector on a real recording against its word transcript."""
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import numpy as np
 import soundfile
+from conftest import ROOT, frames_in_words
 
-from recell_train import recell
 from recell_train.evaluate import FPS, coupling, frozen_seconds, talking
 from recell_train.synth.corpus import level_db
 
-ROOT = Path(__file__).resolve().parents[2]
 SPEECH = ROOT / "tests" / "data" / "speech"
-MFCC_COLUMNS = 26
 WRISTS = [0, 1]
 
 
@@ -74,10 +70,7 @@ def test_a_still_figure_while_talking_is_frozen_for_exactly_that_long():
 
 def test_talking_is_found_where_the_transcript_has_words(tmp_path):
     samples, rate = soundfile.read(SPEECH / "mary.wav")
-    features = tmp_path / "features.npy"
-    vocab = ROOT / "models" / "default" / "vocab.json"
-    recell.run("features", SPEECH / "mary.wav", "--vocab", vocab, "--words", SPEECH / "mary.TextGrid", "-o", features)
-    in_words = np.load(features)[:, MFCC_COLUMNS:].any(axis=1)  # the text columns are spread over word spans
+    in_words = frames_in_words(SPEECH / "mary.wav", SPEECH / "mary.TextGrid", tmp_path)
     detected = talking(level_db(samples, rate, len(in_words)))
     assert detected[in_words].mean() > 0.9, "words are found as talking"
     near_words = np.convolve(in_words, np.ones(FPS), mode="same") > 0  # within half a second of a word

@@ -14,6 +14,7 @@ import onnx
 import onnxruntime
 import pytest
 
+from recell_train import data as data_module
 from recell_train import recell
 from recell_train.data import DataError
 from recell_train.evaluate import evaluate_speech
@@ -21,7 +22,7 @@ from recell_train.evaluate import main as evaluate_main
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
 from recell_train.infer import main as infer_main
 from recell_train.reference import Trained, generate
-from recell_train.train import add_transcript_flag
+from recell_train.train import add_transcript_flag, model_input
 from recell_train.train import main as train_main
 
 TINY = ["ae_epochs=1", "recell_epochs=2", "zeroing_epochs=1", "recell_batch=32", "sequences_per_epoch=256"]
@@ -145,6 +146,17 @@ def test_infer_without_words_clears_the_transcript_flag(bundle, tmp_path):
     )
     features = np.load(tmp_path / "features.npy")
     assert features[:, -1].max() == 0.0 and not features[:, 26:].any()
+
+
+def test_clips_without_a_transcript_train_with_the_flag_cleared(run, tiny_corpus):
+    """The corpus's real-voice clips (an empty TSV) are speech without a transcript, not a
+    transcript in which the speaker says nothing."""
+    corpus = data_module.load(run / "arrays")
+    for clip in corpus.clips:
+        transcribed = (tiny_corpus / clip.split / "tsv" / f"{clip.name}.tsv").read_text() != ""
+        flag = model_input(clip, corpus.mfcc_columns)[:, -1]
+        assert np.all(flag == (1.0 if transcribed else 0.0)), clip.name
+    assert {bool(clip.speech[:, corpus.mfcc_columns :].any()) for clip in corpus.clips} == {True, False}
 
 
 def test_missing_clip_files_are_named(tiny_corpus, tmp_path):

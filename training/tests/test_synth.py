@@ -1,6 +1,8 @@
 """The synthetic corpus: TTS word timings, the GENEA layout that `recell dataset`
-reads, determinism, and motion that is continuous, planted, conversational in
-magnitude, coupled to the speech and determined by it."""
+reads, determinism, real recordings as speakers (their voiced stretches, the
+validation recordings kept out), and motion that is continuous, planted,
+conversational in magnitude, coupled to the speech and determined by it, with
+a TTS voice or a real one speaking."""
 
 from __future__ import annotations
 
@@ -10,13 +12,17 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import soundfile
+from conftest import frames_in_words
 
 from recell_train import recell
 from recell_train.diagnose import current_animate, study_generator
 from recell_train.evaluate import WRISTS, coupling, speeds
+from recell_train.synth.__main__ import DEFAULT_REAL_SPEECH
 from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, level_db, make_clip
 from recell_train.synth.motion import FPS, HAND_SHAPES, Skeleton, gesture_pose, hand_shape
 from recell_train.synth.prosody import SpokenWord, analyse
+from recell_train.synth.real import RealSpeech, training_recordings, voiced_stretches
 from recell_train.synth.tts import ESPEAK_VOICES, Synthesizer, Voice
 
 SENTENCE = "Well, I think the old house was beautiful, and my friend painted the kitchen yesterday."
@@ -52,16 +58,66 @@ def test_corpus_has_the_genea_layout_and_converts(tiny_corpus, tmp_path):
         assert abs(clip["audio_frames"] - clip["motion_frames"]) <= 1
 
 
+def test_real_voices_speak_only_in_training_clips_and_have_no_transcript(tiny_corpus):
+    summary = json.loads((tiny_corpus / "corpus.json").read_text())
+    assert summary["real_recordings"] and not set(summary["real_recordings"]) & set(VALIDATION_RECORDINGS)
+    real = [r for r in summary["clip_list"] if r["speaker"] == "real recordings"]
+    assert real and all(r["split"] == "trn" for r in real)
+    for record in summary["clip_list"]:
+        transcript = (tiny_corpus / record["split"] / "tsv" / f"{record['name']}.tsv").read_text()
+        assert (transcript == "") == (record in real), record["name"]
+
+
 def test_generation_is_deterministic(tiny_corpus, tmp_path, tiny_corpus_maker):
     again = tiny_corpus_maker(tmp_path / "again", jobs=1)
     for path in sorted((tiny_corpus / "trn").rglob("*.*")):
         assert path.read_bytes() == (again / path.relative_to(tiny_corpus)).read_bytes(), path
 
 
+VALIDATION_RECORDINGS = ["acoustic_corpus.wav", "cold_corpus.wav", "cold_corpus3.wav"]  # MFA's, with TextGrids
+
+
+def test_recordings_with_a_transcript_are_kept_out_of_training(tmp_path):
+    for name in ("kept.wav", "trained.wav", "trained_too.WAV", "kept.TextGrid", "notes.txt"):
+        (tmp_path / name).touch()
+    assert [p.name for p in training_recordings(tmp_path)] == ["trained.wav", "trained_too.WAV"]
+    trained = {p.name for p in training_recordings(DEFAULT_REAL_SPEECH)}
+    assert trained and not trained & set(VALIDATION_RECORDINGS)
+    with pytest.raises(FileNotFoundError, match="no folder of real speech"):
+        training_recordings(tmp_path / "missing")
+
+
+def test_voiced_stretches_are_where_an_aligner_found_words(tmp_path):
+    """On the three monologues whose words Montreal Forced Aligner timed (quiet, noisy recordings),
+    the voiced stretches cover most of the words' frames and lie mostly inside words."""
+    recalls, precisions = [], []
+    for name in VALIDATION_RECORDINGS:
+        wav = DEFAULT_REAL_SPEECH / name
+        in_words = frames_in_words(wav, wav.with_suffix(".TextGrid"), tmp_path)
+        samples, rate = soundfile.read(wav, dtype="float32")
+        voiced = np.zeros(len(in_words), bool)
+        for start, end in voiced_stretches(samples, rate):
+            voiced[int(start * FPS) : int(end * FPS) + 1] = True
+        recalls.append(voiced[in_words].mean())
+        precisions.append(in_words[voiced].mean())
+    assert np.mean(recalls) > 0.7 and np.mean(precisions) > 0.7, (recalls, precisions)
+
+
 @pytest.fixture(scope="module")
-def clip(skeleton_path):
+def real_speech() -> RealSpeech:
+    return RealSpeech(DEFAULT_REAL_SPEECH)
+
+
+def speaker(kind: str, real_speech: RealSpeech) -> RealSpeech | None:
+    """What `make_clip` takes for a clip spoken by a TTS voice (None) or a real recording."""
+    return real_speech if kind == "real" else None
+
+
+@pytest.fixture(scope="module", params=["tts", "real"])
+def clip(request, skeleton_path, real_speech):
     plan = ClipPlan(clip_seconds=(30.0, 30.0), partner_share=1.0)
-    return make_clip(np.random.default_rng(11), Synthesizer(), Skeleton.load(skeleton_path), plan)
+    skeleton = Skeleton.load(skeleton_path)
+    return make_clip(np.random.default_rng(11), Synthesizer(), skeleton, plan, speaker(request.param, real_speech))
 
 
 @pytest.fixture(scope="module")
@@ -108,20 +164,23 @@ def test_motion_is_conversational_in_magnitude(clip, positions, skeleton_path):
     assert speed[far].mean() <= 10.0
 
 
-def test_ground_truth_couples_motion_to_speech(skeleton_path):
+def test_ground_truth_couples_motion_to_speech(skeleton_path, real_speech):
     """Hand speed follows the loudness of the mix (partner and noise included) as natural motion
-    does: the coupling gain of `evaluate`, averaged over clips, is at least 0.35."""
+    does: the coupling gain of `evaluate`, averaged over clips spoken by TTS voices and by real
+    ones, is at least 0.35, and no worse than 0.3 for either kind (single clips range from about
+    0.15 to 0.6, depending on how much of the clip the speaker talks)."""
     skeleton = Skeleton.load(skeleton_path)
     synth, plan = Synthesizer(), ClipPlan(clip_seconds=(40.0, 50.0))
     wrists = [joint(skeleton_path, n) for n in WRISTS]
-    gains = []
-    for seed in range(4):
-        clip = make_clip(np.random.default_rng([31, seed]), synth, skeleton, plan)
+    gains: dict[str, list[float]] = {"tts": [], "real": []}
+    for kind, seed in [(kind, seed) for kind in gains for seed in range(4)]:
+        clip = make_clip(np.random.default_rng([31, seed]), synth, skeleton, plan, speaker(kind, real_speech))
         with tempfile.TemporaryDirectory() as scratch:
             recell.write_bvh(clip.channels, skeleton_path, Path(scratch) / "clip.bvh")
             positions = recell.joint_positions(Path(scratch) / "clip.bvh")
-        gains.append(coupling(level_db(clip.audio, SAMPLE_RATE, len(positions)), positions, wrists)["gain"])
-    assert np.mean(gains) >= 0.35, gains
+        gains[kind].append(coupling(level_db(clip.audio, SAMPLE_RATE, len(positions)), positions, wrists)["gain"])
+    assert np.mean(gains["tts"] + gains["real"]) >= 0.35, gains
+    assert min(np.mean(gains["tts"]), np.mean(gains["real"])) >= 0.3, gains
 
 
 def syllables(level: np.ndarray, start: float, count: int, db: float) -> list[int]:

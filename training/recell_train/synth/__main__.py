@@ -17,9 +17,11 @@ from tqdm import tqdm
 from recell_train import recell
 
 from .corpus import ClipPlan
+from .real import training_recordings
 from .writer import init_worker, write_clip
 
 DEFAULT_SKELETON = recell.PROJECT_ROOT.parent / "shared" / "reference" / "genea2022-skeleton.json"
+DEFAULT_REAL_SPEECH = recell.PROJECT_ROOT.parent / "shared" / "data" / "speech-real"
 
 
 def main(argv: list[str] | None = None) -> None:
@@ -36,11 +38,31 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--clip-seconds", type=float, nargs=2, default=(40.0, 80.0), metavar=("MIN", "MAX"))
     parser.add_argument("--jobs", type=int, default=2, help="worker processes")
     parser.add_argument("--skeleton", type=Path, default=DEFAULT_SKELETON, help="GENEA skeleton JSON")
+    parser.add_argument(
+        "--real-speech",
+        type=Path,
+        default=DEFAULT_REAL_SPEECH,
+        help="folder of real recordings (WAV) that speak in --real-share of the training clips; "
+        "recordings with a TextGrid beside them are left out, as the real-voice validation set",
+    )
+    parser.add_argument(
+        "--real-share", type=float, default=0.15, help="share of training clips spoken by a real recording (0: none)"
+    )
     args = parser.parse_args(argv)
     if not args.skeleton.is_file():
         sys.exit(f"error: no skeleton at {args.skeleton} (give --skeleton)")
     if args.hours <= 0 or not 0 <= args.val_fraction < 1 or not 0 < args.clip_seconds[0] <= args.clip_seconds[1]:
         sys.exit("error: need --hours > 0, 0 <= --val-fraction < 1 and 0 < MIN <= MAX for --clip-seconds")
+    if not 0 <= args.real_share <= 1:
+        sys.exit(f"error: --real-share must be between 0 and 1, not {args.real_share}")
+    real_recordings = []
+    if args.real_share > 0:
+        try:
+            real_recordings = [p.name for p in training_recordings(args.real_speech)]
+        except FileNotFoundError as error:
+            sys.exit(f"error: {error} (give --real-speech DIR, or --real-share 0 for TTS voices only)")
+        if not real_recordings:
+            sys.exit(f"error: {args.real_speech} has no WAV recording without a TextGrid beside it")
 
     clips = max(2, round(args.hours * 3600 / np.mean(args.clip_seconds)))
     val = max(1, round(clips * args.val_fraction)) if args.val_fraction > 0 else 0
@@ -51,13 +73,15 @@ def main(argv: list[str] | None = None) -> None:
             (args.out / split / kind).mkdir(parents=True, exist_ok=True)
     recell.binary()  # fail before any work if the binary is missing
 
-    plan = ClipPlan(clip_seconds=tuple(args.clip_seconds))
+    plan = ClipPlan(clip_seconds=tuple(args.clip_seconds), real_share=args.real_share, real_speech=args.real_speech)
     started = time.time()
     context = multiprocessing.get_context("spawn")
     with context.Pool(args.jobs, init_worker, (str(args.skeleton), plan)) as pool:
         records = list(tqdm(pool.imap(write_clip, jobs), total=len(jobs), unit="clip", desc="synth"))
     summary = {
         "seed": args.seed,
+        "real_share": args.real_share,
+        "real_recordings": real_recordings,
         "clips": len(records),
         "hours": round(sum(r["seconds"] for r in records) / 3600, 3),
         "speaker_speech_hours": round(sum(r["speaker_speech_seconds"] for r in records) / 3600, 3),

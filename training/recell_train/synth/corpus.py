@@ -5,21 +5,26 @@ A clip is the target speaker talking in turns of one to three sentences,
 with pauses and silences of varied length; in some clips a partner (another
 voice, quieter, never in the transcript) takes turns too, and the target
 speaker listens. Augmentation: level changes per sentence, background noise,
-band-limiting to 8 kHz.
+band-limiting to 8 kHz. In a share of the training clips the speaker is a
+real recording instead of a TTS voice (`real`); those clips have no
+transcript.
 """
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from math import gcd
+from pathlib import Path
 
 import numpy as np
 from scipy.signal import butter, resample_poly, sosfiltfilt
 
 from .motion import FPS, Skeleton, animate
 from .prosody import SpokenWord
+from .real import RealSpeech
 from .sentences import SentenceMaker
-from .tts import ESPEAK_VOICES, FESTIVAL_VOICES, FLITE_VOICES, Synthesizer, Voice
+from .tts import ESPEAK_VOICES, FESTIVAL_VOICES, FLITE_VOICES, Synthesizer, Utterance, Voice
 
 SAMPLE_RATE = 44100  # as the GENEA 2022 recordings
 
@@ -32,14 +37,17 @@ class ClipPlan:
     partner_share: float = 0.5  # share of clips with a conversation partner
     noise_share: float = 0.6
     band_limit_share: float = 0.3
+    real_share: float = 0.0  # share of training clips whose speaker is a real recording from real_speech
+    real_speech: Path | None = None  # a folder of WAV files (those with a TextGrid beside them are left out)
 
 
 @dataclass
 class Clip:
     audio: np.ndarray  # float32 at SAMPLE_RATE
-    words: list[SpokenWord]  # the target speaker's, for the transcript
+    words: list[SpokenWord]  # the target speaker's, as the motion generator heard them
     channels: np.ndarray  # BVH channel values, (frames, 498)
     info: dict = field(default_factory=dict)
+    transcribed: bool = True  # the words are the transcript (a real recording's are voiced stretches, unnamed)
 
     @property
     def seconds(self) -> float:
@@ -111,15 +119,23 @@ class Conversation:
         return len(self.speaker_level_db)
 
 
-def make_clip(rng: np.random.Generator, synth: Synthesizer, skeleton: Skeleton, plan: ClipPlan) -> Clip:
-    talk = converse(rng, synth, plan)
+def make_clip(
+    rng: np.random.Generator, synth: Synthesizer, skeleton: Skeleton, plan: ClipPlan, real: RealSpeech | None = None
+) -> Clip:
+    """A clip whose speaker is a TTS voice, or with `real`, real recordings (and then no transcript)."""
+    talk = converse(rng, synth, plan, real)
     channels = animate(skeleton, talk.frames, talk.speaker_words, talk.speaker_level_db, talk.partner_words, rng)
-    return Clip(talk.audio, talk.speaker_words, channels, talk.info)
+    return Clip(talk.audio, talk.speaker_words, channels, talk.info, transcribed=real is None)
 
 
-def converse(rng: np.random.Generator, synth: Synthesizer, plan: ClipPlan) -> Conversation:
+def converse(
+    rng: np.random.Generator, synth: Synthesizer, plan: ClipPlan, real: RealSpeech | None = None
+) -> Conversation:
     sentences = SentenceMaker(rng)
-    speaker = draw_voice(rng)
+    speaker = None if real else draw_voice(rng)
+    speaker_line: Callable[[], Utterance] = (
+        (lambda: real.draw(rng)) if real else (lambda: synth.speak(sentences.sentence(), speaker))
+    )
     partner = draw_voice(rng, unlike=speaker) if rng.random() < plan.partner_share else None
     target = rng.uniform(*plan.clip_seconds)
     placed: list[tuple[float, np.ndarray, bool]] = []  # (start, samples at SAMPLE_RATE, is speaker)
@@ -128,9 +144,8 @@ def converse(rng: np.random.Generator, synth: Synthesizer, plan: ClipPlan) -> Co
     t = rng.uniform(0.3, 2.0)
     while t < target:
         speaker_turn = partner is None or rng.random() < 0.65
-        voice = speaker if speaker_turn else partner
         for _ in range(rng.integers(1, 4 if speaker_turn else 3)):
-            utterance = synth.speak(sentences.sentence(), voice)
+            utterance = speaker_line() if speaker_turn else synth.speak(sentences.sentence(), partner)
             gain = 10 ** (rng.uniform(-6.0, 3.0) / 20) if speaker_turn else 10 ** (rng.uniform(-24.0, -14.0) / 20)
             placed.append((t, gain * to_rate(utterance.samples, utterance.sample_rate), speaker_turn))
             spoken = [SpokenWord(w.text, t + w.start, t + w.end) for w in utterance.words]
@@ -149,7 +164,10 @@ def converse(rng: np.random.Generator, synth: Synthesizer, plan: ClipPlan) -> Co
     level = 10 ** (rng.uniform(-22.0, -16.0) / 20) / rms(own[own != 0] if np.any(own) else own)
     own, other = own * level, other * level
     mix = own + other
-    info = {"speaker": speaker.label(), "partner": partner.label() if partner else None}
+    info = {
+        "speaker": speaker.label() if speaker else "real recordings",
+        "partner": partner.label() if partner else None,
+    }
     if rng.random() < plan.noise_share:
         snr = rng.uniform(15.0, 40.0)
         mix += noise(rng, length) * rms(own[own != 0]) * 10 ** (-snr / 20)

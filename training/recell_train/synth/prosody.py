@@ -64,6 +64,12 @@ def phrases_of(words: list[SpokenWord], gap: float = 0.22, longest: float = 3.0)
     return [Phrase(g) for g in groups]
 
 
+def speech_threshold(level_db: np.ndarray, above_floor_db: float, below_peak_db: float) -> float:
+    """The level above which a recording counts as speech: `above_floor_db` over its noise floor (its
+    10th percentile level) and no further than `below_peak_db` under its loud frames (95th percentile)."""
+    return float(max(np.percentile(level_db, 10) + above_floor_db, np.percentile(level_db, 95) - below_peak_db))
+
+
 def level_to_unit(db: np.ndarray | float) -> np.ndarray | float:
     return np.clip((np.asarray(db) - QUIET_DB) / (LOUD_DB - QUIET_DB), 0.0, 1.0)
 
