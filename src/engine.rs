@@ -8,7 +8,10 @@
 //! the order it was sent; a thread applies every waiting command before each
 //! batch, so a batch holds every session whose step is due at that moment.
 //! The engine is runtime-agnostic: a sink may feed a tokio channel, a std
-//! channel or a file.
+//! channel or a file. Each pose comes with the moments its step passed
+//! through the thread ([`StepTimes`]), and the observer hears how long input
+//! waited in the channel, so that the server can say where a frame's latency
+//! goes.
 
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -24,7 +27,9 @@ use crate::text::WordSpan;
 /// What a session produces, in order; `End` or `Failed` is its last event.
 #[derive(Debug, Clone, PartialEq)]
 pub enum Event {
-    Pose(Pose),
+    /// A pose, with the times of the step that completed it (none for the
+    /// last poses of a session, which its end completes without a step).
+    Pose(Pose, Option<StepTimes>),
     Warning(Warning),
     End(Summary),
     Failed(SessionFailure),
@@ -47,16 +52,31 @@ pub trait Sink: Send + 'static {
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub struct SinkClosed;
 
+/// When the step that completed a pose went through its engine thread.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct StepTimes {
+    /// The input that made the step due was applied by the thread.
+    pub due: Instant,
+    /// The tick that ran the step began and ended.
+    pub tick_started: Instant,
+    pub tick_ended: Instant,
+}
+
 impl Sink for Sender<Event> {
     fn send(&mut self, event: Event) -> Result<(), SinkClosed> {
         Sender::send(self, event).map_err(|_| SinkClosed)
     }
 }
 
-/// Told about every engine tick that stepped at least one session (for
-/// metrics); called on the inference thread, so it must be quick.
+/// Told about every engine tick that stepped at least one session and about
+/// every audio chunk applied (for metrics); called on the inference thread,
+/// so it must be quick.
 pub trait TickObserver: Send + Sync + 'static {
     fn tick(&self, steps: usize, duration: Duration);
+    /// An audio chunk waited `queued` between `push_audio` and being applied.
+    fn audio_applied(&self, queued: Duration) {
+        let _ = queued;
+    }
 }
 
 /// No observer.
@@ -66,7 +86,8 @@ impl TickObserver for () {
 
 enum Command {
     Open(u64, Box<Session>, Box<dyn Sink>),
-    Audio(u64, Vec<f32>),
+    /// Samples, and when they were sent.
+    Audio(u64, Vec<f32>, Instant),
     Words(u64, Vec<WordSpan>),
     Finish(u64),
     Close(u64),
@@ -203,7 +224,7 @@ impl SessionHandle {
 
     /// Mono samples at the session's rate.
     pub fn push_audio(&self, samples: Vec<f32>) {
-        self.send(Command::Audio(self.id, samples));
+        self.send(Command::Audio(self.id, samples, Instant::now()));
     }
 
     pub fn add_words(&self, words: Vec<WordSpan>) {
@@ -232,6 +253,10 @@ struct Live {
     id: u64,
     session: Session,
     sink: Box<dyn Sink>,
+    /// Since when the session has had a step due (`Some` exactly while it has).
+    due_since: Option<Instant>,
+    /// The times of the step the last tick ran for it, for its next poses.
+    stepped: Option<StepTimes>,
 }
 
 /// One inference thread: applies commands, runs batches, delivers events.
@@ -335,6 +360,8 @@ impl WorkerLoop {
                     id,
                     session: *session,
                     sink,
+                    due_since: None,
+                    stepped: None,
                 });
                 return;
             }
@@ -347,7 +374,10 @@ impl WorkerLoop {
                 self.open = false;
                 return;
             }
-            Command::Audio(id, samples) => (id, self.with(id, |s| s.push_audio(&samples))),
+            Command::Audio(id, samples, sent) => {
+                self.observer.audio_applied(sent.elapsed());
+                (id, self.with(id, |s| s.push_audio(&samples)))
+            }
             Command::Words(id, words) => (id, self.with(id, |s| s.add_words(&words))),
             Command::Finish(id) => (id, self.with(id, Session::finish)),
         };
@@ -356,12 +386,15 @@ impl WorkerLoop {
         }
     }
 
-    /// Runs `f` on session `id` if it is still live.
+    /// Runs `f` on session `id` if it is still live, and notes when input
+    /// made a step of it due.
     fn with<T>(&mut self, id: u64, f: impl FnOnce(&mut Session) -> T) -> Option<T> {
-        self.live
-            .iter_mut()
-            .find(|l| l.id == id)
-            .map(|l| f(&mut l.session))
+        let live = self.live.iter_mut().find(|l| l.id == id)?;
+        let result = f(&mut live.session);
+        if live.due_since.is_none() && live.session.has_due_step() {
+            live.due_since = Some(Instant::now());
+        }
+        Some(result)
     }
 
     fn fail(&mut self, id: u64, failure: SessionFailure) {
@@ -377,7 +410,11 @@ impl WorkerLoop {
         let started = Instant::now();
         match self.batcher.tick(&mut sessions, &mut self.inference) {
             Ok(0) => {}
-            Ok(steps) => self.observer.tick(steps, started.elapsed()),
+            Ok(steps) => {
+                let ended = Instant::now();
+                self.observer.tick(steps, ended - started);
+                self.stamp_stepped(started, ended);
+            }
             Err(error) => {
                 // A graph that fails fails every session of the batch alike.
                 let failure = SessionFailure::Inference(error.to_string());
@@ -388,19 +425,36 @@ impl WorkerLoop {
         }
     }
 
+    /// A tick steps every session that had a step due: each keeps the
+    /// tick's times for the poses it completed, and stays due (since the same
+    /// input) while it has more steps to run.
+    fn stamp_stepped(&mut self, tick_started: Instant, tick_ended: Instant) {
+        for live in &mut self.live {
+            if let Some(due) = live.due_since {
+                live.stepped = Some(StepTimes {
+                    due,
+                    tick_started,
+                    tick_ended,
+                });
+                live.due_since = live.session.has_due_step().then_some(due);
+            }
+        }
+    }
+
     /// Sends each session's new events; ends sessions that are complete or
     /// whose sink is closed.
     fn deliver(&mut self) {
         self.live.retain_mut(|live| {
             let session = &mut live.session;
             let sink = &mut live.sink;
+            let stepped = live.stepped.take();
             let warnings = session
                 .take_warnings()
                 .try_for_each(|w| sink.send(Event::Warning(w)));
             let sent = warnings.and_then(|()| {
                 session
                     .take_poses()
-                    .try_for_each(|p| sink.send(Event::Pose(p)))
+                    .try_for_each(|p| sink.send(Event::Pose(p, stepped)))
             });
             if sent.is_err() {
                 return false;

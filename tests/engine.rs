@@ -28,7 +28,7 @@ fn collect(events: &Receiver<Event>) -> Vec<Pose> {
     let mut poses = Vec::new();
     loop {
         match events.recv().unwrap() {
-            Event::Pose(pose) => poses.push(pose),
+            Event::Pose(pose, _) => poses.push(pose),
             Event::Warning(w) => panic!("unexpected warning {w:?}"),
             Event::End(summary) => {
                 assert_eq!(summary.frames, poses.len() as u64);
@@ -102,7 +102,7 @@ fn sessions_joining_and_leaving_do_not_disturb_each_other() {
     assert!(
         quitter_events
             .iter()
-            .all(|e| matches!(e, Event::Pose(_) | Event::Warning(_)))
+            .all(|e| matches!(e, Event::Pose(..) | Event::Warning(_)))
     );
     match bad_events.recv().unwrap() {
         Event::Failed(SessionFailure::Input(SessionError::WordsWithoutTranscript)) => {}

@@ -86,6 +86,7 @@ async fn a_session_gives_exactly_what_generate_gives() {
         .await;
     let audio = wav_bytes("tests/data/speech/mary.wav");
     let mut at = 0;
+    let mut chunks = 0;
     for (index, size) in chunk_sizes(7).enumerate() {
         if at >= audio.len() {
             break;
@@ -93,6 +94,7 @@ async fn a_session_gives_exactly_what_generate_gives() {
         let end = (at + size).min(audio.len());
         client.send_audio(&audio[at..end]).await;
         at = end;
+        chunks += 1;
         if index == 3 {
             client
                 .send_json(json!({"type": "words", "words": first}))
@@ -106,7 +108,43 @@ async fn a_session_gives_exactly_what_generate_gives() {
     let end = transcript.end().expect("an end message");
     assert_eq!(end["frames"], expected.len());
     assert!((end["audio_seconds"].as_f64().unwrap() - 1.8696875).abs() < 1e-9);
+    assert_stages_account_for_the_latency(&server, expected.len(), chunks).await;
     server.stop().await;
+}
+
+/// Where the frames of the one session a server served spent their time:
+/// every audio chunk passed the input queue, every frame each stage of its
+/// path (its last step runs once `end` is in, so every pose comes from a
+/// step), and the stages of a frame lie within the latency it added.
+async fn assert_stages_account_for_the_latency(server: &TestServer, frames: usize, chunks: usize) {
+    let input_queue = stage_metric(server, "count", "input_queue").await;
+    assert_eq!(input_queue, chunks as f64);
+    let mut in_stages = 0.0;
+    for stage in FRAME_STAGES {
+        let count = stage_metric(server, "count", stage).await;
+        assert_eq!(count, frames as f64, "{stage}");
+        in_stages += stage_metric(server, "sum", stage).await;
+    }
+    let added = server.metric("recell_added_latency_seconds_sum").await;
+    assert!(
+        in_stages > 0.0 && in_stages <= added,
+        "{in_stages} s in stages, {added} s added"
+    );
+}
+
+/// The stages every frame passes, in order (`input_queue` counts chunks).
+const FRAME_STAGES: [&str; 6] = [
+    "wait_for_tick",
+    "tick",
+    "delivery",
+    "pacing_hold",
+    "encode",
+    "write",
+];
+
+async fn stage_metric(server: &TestServer, part: &str, stage: &str) -> f64 {
+    let name = format!("recell_frame_stage_seconds_{part}{{stage=\"{stage}\"}}");
+    server.metric(&name).await
 }
 
 #[tokio::test]
@@ -644,12 +682,14 @@ async fn http_endpoints() {
         );
     }
     let metrics = server.metrics().await;
-    // Every reason is a series from the start, at 0.
+    // Every reason and every stage is a series from the start, at 0.
     for series in [
         "recell_sessions_rejected_total{reason=\"server_full\"} 0",
         "recell_sessions_rejected_total{reason=\"unauthorized\"} 0",
         "recell_sessions_failed_total{reason=\"bad_start\"} 0",
         "recell_sessions_failed_total{reason=\"internal\"} 0",
+        "recell_frame_stage_seconds_count{stage=\"input_queue\"} 0",
+        "recell_frame_stage_seconds_count{stage=\"write\"} 0",
     ] {
         assert!(metrics.contains(series), "{series} missing");
     }

@@ -1,8 +1,10 @@
 //! The server's Prometheus metrics (served as text at `/metrics`): sessions
 //! active, started, rejected and failed by reason, frames emitted, the added
-//! per-frame latency, and the engine's step batch sizes and durations. Every
-//! reason a session can be refused or fail for is exported from the start, at
-//! 0, so that dashboards and alerts see the series before the first event.
+//! per-frame latency and where it goes (a histogram per [`Stage`] of a frame's
+//! path), and the engine's step batch sizes and durations. Every reason a
+//! session can be refused or fail for, and every stage, is exported from the
+//! start, at 0, so that dashboards and alerts see the series before the first
+//! event.
 
 use std::time::Duration;
 
@@ -22,6 +24,66 @@ struct Reason {
     reason: &'static str,
 }
 
+/// The stages of one frame's path through the server, in order: its audio
+/// reaches the engine, the step it completes waits for and runs in a tick,
+/// the pose reaches the session's task, waits for its release time, is
+/// encoded and written. A frame's added latency is about their sum.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Stage {
+    /// An audio chunk between the session's task and the engine thread applying it.
+    InputQueue,
+    /// The step due (its input applied) until the tick that runs it starts:
+    /// the batch window and ticks running before it.
+    WaitForTick,
+    /// The tick that ran the step (every session of its batch).
+    Tick,
+    /// The tick's end until the session's task has the pose.
+    Delivery,
+    /// Held for its release time (`pacing: realtime`); about 0 under `asap`.
+    PacingHold,
+    /// JSON or binary encoding.
+    Encode,
+    /// Writing the message to the socket.
+    Write,
+}
+
+impl Stage {
+    pub const ALL: [Stage; 7] = [
+        Stage::InputQueue,
+        Stage::WaitForTick,
+        Stage::Tick,
+        Stage::Delivery,
+        Stage::PacingHold,
+        Stage::Encode,
+        Stage::Write,
+    ];
+
+    pub fn name(self) -> &'static str {
+        match self {
+            Stage::InputQueue => "input_queue",
+            Stage::WaitForTick => "wait_for_tick",
+            Stage::Tick => "tick",
+            Stage::Delivery => "delivery",
+            Stage::PacingHold => "pacing_hold",
+            Stage::Encode => "encode",
+            Stage::Write => "write",
+        }
+    }
+}
+
+#[derive(Debug, Clone, Hash, PartialEq, Eq, EncodeLabelSet)]
+struct StageLabel {
+    stage: &'static str,
+}
+
+type StageHistograms = Family<StageLabel, Histogram, fn() -> Histogram>;
+
+/// 20 µs .. 0.66 s: the stages of a frame that keeps to its 33 ms budget are
+/// mostly well under a millisecond.
+fn stage_buckets() -> Histogram {
+    Histogram::new(exponential_buckets(0.00002, 2.0, 16))
+}
+
 pub struct Metrics {
     registry: Registry,
     pub active: Gauge,
@@ -33,6 +95,7 @@ pub struct Metrics {
     pub added_latency: Histogram,
     batch_size: Histogram,
     step_duration: Histogram,
+    stages: StageHistograms,
 }
 
 impl Metrics {
@@ -49,6 +112,7 @@ impl Metrics {
             added_latency: Histogram::new(exponential_buckets(0.0005, 2.0, 15)),
             batch_size: Histogram::new(exponential_buckets(1.0, 2.0, 10)),
             step_duration: Histogram::new(exponential_buckets(0.0001, 2.0, 14)),
+            stages: Family::new_with_constructor(stage_buckets),
         };
         metrics.register();
         metrics.start_every_reason_at_zero();
@@ -70,6 +134,11 @@ impl Metrics {
                 create_series(&self.failed, code.name());
             }
         }
+        for stage in Stage::ALL {
+            let _series = self.stages.get_or_create(&StageLabel {
+                stage: stage.name(),
+            });
+        }
     }
 
     fn register(&mut self) {
@@ -90,6 +159,9 @@ impl Metrics {
         registry.register("step_batch_size", batch, self.batch_size.clone());
         let step = "Duration of one engine tick that stepped at least one session";
         registry.register("step_duration_seconds", step, self.step_duration.clone());
+        let stages =
+            "Per frame: time spent in each stage of its path (input_queue per audio chunk)";
+        registry.register("frame_stage_seconds", stages, self.stages.clone());
     }
 
     pub fn started(&self) {
@@ -106,6 +178,15 @@ impl Metrics {
 
     pub fn failed(&self, reason: &'static str) {
         self.failed.get_or_create(&Reason { reason }).inc();
+    }
+
+    pub fn stage(&self, stage: Stage, duration: Duration) {
+        let label = StageLabel {
+            stage: stage.name(),
+        };
+        self.stages
+            .get_or_create(&label)
+            .observe(duration.as_secs_f64());
     }
 
     /// The Prometheus text exposition.
@@ -132,5 +213,9 @@ impl TickObserver for Metrics {
     fn tick(&self, steps: usize, duration: Duration) {
         self.batch_size.observe(steps as f64);
         self.step_duration.observe(duration.as_secs_f64());
+    }
+
+    fn audio_applied(&self, queued: Duration) {
+        self.stage(Stage::InputQueue, queued);
     }
 }

@@ -16,6 +16,7 @@
 
 pub mod admission;
 pub mod config;
+mod live;
 pub mod metrics;
 pub mod protocol;
 mod session;

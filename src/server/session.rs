@@ -1,11 +1,10 @@
-//! One WebSocket session, from its `start` to its close: reads the client's
-//! messages and feeds the engine, writes the engine's poses (at once, or paced
-//! at 30 fps), enforces the per-session limits, measures the latency it adds,
-//! and ends with exactly one of: `end` + close 1000, `error` + its close code,
-//! or a vanished peer. Everything that can go wrong becomes a [`Fault`] here
-//! and is written to the client in one place (`close_with`).
+//! One WebSocket connection, from its upgrade to its close: waits for
+//! `start` and checks it, opens the engine session, sends `ready`, hands the
+//! started session to [`Live`], and ends with exactly one of: `end` + close
+//! 1000, `error` + its close code, or a vanished peer. Everything that can go
+//! wrong becomes a [`Fault`] and is written to the client in one place
+//! (`close_with`).
 
-use std::collections::VecDeque;
 use std::net::SocketAddr;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
@@ -16,19 +15,17 @@ use futures_util::stream::{SplitSink, SplitStream};
 use futures_util::{SinkExt, StreamExt};
 use tokio::sync::{OwnedSemaphorePermit, mpsc, watch};
 use tokio::time::{Instant, sleep_until, timeout};
-use tracing::{Instrument, debug, info, info_span, warn};
+use tracing::{Instrument, debug, info, info_span};
 
 use super::config::Limits;
-use super::protocol::{
-    ClientMessage, ErrorCode, Fault, Pacing, PcmDecoder, PoseFormat, Start, end_json,
-    going_away_json, pose_binary, ready_json, warning_json,
-};
+use super::live::Live;
+use super::protocol::{ClientMessage, ErrorCode, Fault, Start, end_json, ready_json};
 use super::{AppState, Phase};
-use crate::engine::{Event, SessionFailure, SessionHandle, Sink, SinkClosed};
-use crate::stream::{Pose, SessionError, SessionLimits, SessionOptions, Summary};
+use crate::engine::{Event, Sink, SinkClosed};
+use crate::stream::{SessionLimits, SessionOptions, Summary};
 
-type Writer = SplitSink<WebSocket, Message>;
-type Reader = SplitStream<WebSocket>;
+pub(super) type Writer = SplitSink<WebSocket, Message>;
+pub(super) type Reader = SplitStream<WebSocket>;
 
 /// Serves one upgraded connection; `permit` is its session slot.
 pub async fn serve(
@@ -64,7 +61,7 @@ pub async fn refuse_full(socket: WebSocket, state: Arc<AppState>, peer: SocketAd
 }
 
 /// How a session ended.
-enum Outcome {
+pub(super) enum Outcome {
     /// `end` was sent; `going_away` if the server was shutting down.
     Completed {
         summary: Summary,
@@ -127,7 +124,11 @@ fn close_frame(code: u16, reason: &'static str) -> Message {
 }
 
 /// Writes one message within the write timeout.
-async fn write(writer: &mut Writer, message: Message, limits: &Limits) -> Result<(), Stop> {
+pub(super) async fn write(
+    writer: &mut Writer,
+    message: Message,
+    limits: &Limits,
+) -> Result<(), Stop> {
     match timeout(limits.write_timeout(), writer.send(message)).await {
         Ok(Ok(())) => Ok(()),
         Ok(Err(_)) => Err(Stop::Vanished),
@@ -142,7 +143,7 @@ async fn write(writer: &mut Writer, message: Message, limits: &Limits) -> Result
 }
 
 /// Why the session loop stops early.
-enum Stop {
+pub(super) enum Stop {
     Fault(Fault),
     Vanished,
 }
@@ -172,21 +173,13 @@ impl Sink for QueueSink {
     }
 }
 
-/// What woke the session loop.
-enum Input {
-    Message(Option<Result<Message, axum::Error>>),
-    Event(Option<Event>),
-    Release,
-    Ping,
-    Idle,
-    Phase,
-}
-
-struct Connection<'a> {
-    state: &'a AppState,
-    limits: &'a Limits,
-    phase: watch::Receiver<Phase>,
-    last_input: Instant,
+/// A client's connection: the server's state and limits, shutdown phases,
+/// and when the client last sent anything.
+pub(super) struct Connection<'a> {
+    pub(super) state: &'a AppState,
+    pub(super) limits: &'a Limits,
+    pub(super) phase: watch::Receiver<Phase>,
+    pub(super) last_input: Instant,
 }
 
 impl<'a> Connection<'a> {
@@ -319,7 +312,7 @@ impl<'a> Connection<'a> {
 
     /// Unwraps what the reader gave: `None` for control frames the loop can
     /// ignore, an error for a vanished peer or an oversized message.
-    fn read(
+    pub(super) fn read(
         &mut self,
         message: Option<Result<Message, axum::Error>>,
     ) -> Result<Option<Message>, Stop> {
@@ -349,11 +342,11 @@ impl<'a> Connection<'a> {
         }
     }
 
-    fn idle_deadline(&self) -> Instant {
+    pub(super) fn idle_deadline(&self) -> Instant {
         self.last_input + self.limits.idle_timeout()
     }
 
-    fn idle_fault(&self) -> Fault {
+    pub(super) fn idle_fault(&self) -> Fault {
         Fault::new(
             ErrorCode::IdleTimeout,
             format!(
@@ -364,7 +357,7 @@ impl<'a> Connection<'a> {
     }
 }
 
-fn slow_reader(limits: &Limits) -> Fault {
+pub(super) fn slow_reader(limits: &Limits) -> Fault {
     Fault::new(
         ErrorCode::SlowReader,
         format!(
@@ -379,324 +372,6 @@ impl Stop {
         match self {
             Stop::Fault(fault) => Outcome::Failed(fault),
             Stop::Vanished => Outcome::Vanished,
-        }
-    }
-}
-
-/// A started session.
-struct Live {
-    handle: SessionHandle,
-    start: Start,
-    decoder: PcmDecoder,
-    fps: f64,
-    latency_frames: usize,
-    /// Input is over: `end` came, or the server is draining.
-    ended: bool,
-    samples: u64,
-    /// Poses the engine has delivered (sent or waiting for their time).
-    poses_received: u64,
-    first_audio: Option<Instant>,
-    /// Audio seconds received by the end of each message, and when it came;
-    /// the end of input is infinitely many seconds.
-    arrivals: VecDeque<(f64, Instant)>,
-    /// Poses waiting for their wall-clock time (realtime pacing).
-    paced: VecDeque<Pose>,
-    /// The summary, once the engine is done, held until the paced poses are out.
-    summary: Option<Summary>,
-    going_away: bool,
-    ping_due: Instant,
-}
-
-impl Live {
-    fn new(connection: &Connection, start: Start, handle: SessionHandle) -> Self {
-        Self {
-            decoder: PcmDecoder::new(start.encoding, start.channels),
-            fps: connection.state.model.fps,
-            latency_frames: handle.latency_frames(),
-            handle,
-            start,
-            ended: false,
-            samples: 0,
-            poses_received: 0,
-            first_audio: None,
-            arrivals: VecDeque::new(),
-            paced: VecDeque::new(),
-            summary: None,
-            going_away: false,
-            ping_due: Instant::now() + connection.limits.ping_interval(),
-        }
-    }
-
-    async fn run(
-        &mut self,
-        connection: &mut Connection<'_>,
-        writer: &mut Writer,
-        reader: &mut Reader,
-        events: &mut mpsc::Receiver<Event>,
-    ) -> Result<Outcome, Stop> {
-        loop {
-            if self.paced.is_empty()
-                && let Some(summary) = self.summary.take()
-            {
-                return Ok(Outcome::Completed {
-                    summary,
-                    going_away: self.going_away,
-                });
-            }
-            let held_back = self.holds_input_back(connection.limits);
-            if held_back {
-                // The idle clock does not run while the server is the one
-                // not reading.
-                connection.last_input = Instant::now();
-            }
-            let release = self.next_release();
-            let idle = connection.idle_deadline();
-            let input = tokio::select! {
-                message = reader.next(), if !held_back => Input::Message(message),
-                event = events.recv(), if self.summary.is_none() => Input::Event(event),
-                _ = sleep_until(release.unwrap_or(idle)), if release.is_some() => Input::Release,
-                _ = sleep_until(self.ping_due) => Input::Ping,
-                _ = sleep_until(idle), if !self.ended => Input::Idle,
-                _ = connection.phase.changed() => Input::Phase,
-            };
-            match input {
-                Input::Message(message) => {
-                    if let Some(message) = connection.read(message)? {
-                        self.on_message(message, connection.limits)?;
-                    }
-                }
-                Input::Event(event) => self.on_event(event, writer, connection).await?,
-                Input::Release => self.release_due(writer, connection).await?,
-                Input::Ping => {
-                    self.ping_due = Instant::now() + connection.limits.ping_interval();
-                    write(writer, Message::Ping(Default::default()), connection.limits).await?;
-                }
-                Input::Idle => return Err(connection.idle_fault().into()),
-                Input::Phase => self.on_phase(connection, writer).await?,
-            }
-        }
-    }
-
-    /// Input after the end is an error, unless the end was the server's
-    /// own (draining), which the client may not have seen yet.
-    fn on_message(&mut self, message: Message, limits: &Limits) -> Result<(), Fault> {
-        if self.going_away {
-            return Ok(());
-        }
-        let after_end = || Fault::new(ErrorCode::AfterEnd, "a message came after `end`");
-        match message {
-            Message::Binary(_) if self.ended => Err(after_end()),
-            Message::Binary(bytes) => self.on_audio(&bytes, limits),
-            Message::Text(text) => match ClientMessage::parse(&text)? {
-                _ if self.ended => Err(after_end()),
-                ClientMessage::Start(_) => Err(Fault::new(ErrorCode::BadStart, "a second `start`")),
-                ClientMessage::Words(words) => {
-                    self.handle.add_words(words);
-                    Ok(())
-                }
-                ClientMessage::End => {
-                    self.close_input();
-                    Ok(())
-                }
-            },
-            _ => Ok(()),
-        }
-    }
-
-    fn on_audio(&mut self, bytes: &[u8], limits: &Limits) -> Result<(), Fault> {
-        let samples = self.decoder.decode(bytes)?;
-        let now = Instant::now();
-        let first = *self.first_audio.get_or_insert(now);
-        self.samples += samples.len() as u64;
-        let seconds = self.audio_seconds();
-        if seconds > limits.max_session_seconds {
-            return Err(Fault::new(
-                ErrorCode::SessionTooLong,
-                format!(
-                    "the audio passed the limit of {} s per session",
-                    limits.max_session_seconds
-                ),
-            ));
-        }
-        let lead = seconds - (now - first).as_secs_f64();
-        if self.start.pacing == Pacing::Realtime && lead > limits.max_audio_lead_seconds {
-            return Err(Fault::new(
-                ErrorCode::TooFast,
-                format!(
-                    "under realtime pacing the audio ran {lead:.2} s ahead of the wall clock \
-                     (limit {} s); send it at real-time pace or use pacing asap",
-                    limits.max_audio_lead_seconds
-                ),
-            ));
-        }
-        self.arrivals.push_back((seconds, now));
-        self.handle.push_audio(samples);
-        Ok(())
-    }
-
-    /// Whether the audio received runs so far ahead of the poses that the
-    /// connection should not be read for now.
-    fn holds_input_back(&self, limits: &Limits) -> bool {
-        let covered = self.needed_audio_seconds(self.poses_received);
-        !self.ended && self.audio_seconds() - covered > limits.max_buffered_seconds
-    }
-
-    fn audio_seconds(&self) -> f64 {
-        self.samples as f64 / self.start.sample_rate as f64
-    }
-
-    fn close_input(&mut self) {
-        if !self.ended {
-            self.ended = true;
-            self.arrivals.push_back((f64::INFINITY, Instant::now()));
-            self.handle.finish();
-        }
-    }
-
-    async fn on_event(
-        &mut self,
-        event: Option<Event>,
-        writer: &mut Writer,
-        connection: &Connection<'_>,
-    ) -> Result<(), Stop> {
-        let limits = connection.limits;
-        if matches!(event, Some(Event::Pose(_))) {
-            self.poses_received += 1;
-        }
-        match event {
-            Some(Event::Pose(pose)) if self.paced_now() => {
-                self.send_pose(pose, writer, connection).await?
-            }
-            Some(Event::Pose(pose)) => self.paced.push_back(pose),
-            Some(Event::Warning(warning)) => {
-                write(writer, Message::Text(warning_json(&warning).into()), limits).await?
-            }
-            Some(Event::End(summary)) => self.summary = Some(summary),
-            Some(Event::Failed(failure)) => return Err(failure_fault(failure).into()),
-            // The engine dropped the session: the queue overflowed (checked
-            // by the caller) or the engine stopped.
-            None => return Err(slow_reader(limits).into()),
-        }
-        Ok(())
-    }
-
-    /// Whether poses go out as soon as they come.
-    fn paced_now(&self) -> bool {
-        self.start.pacing == Pacing::Asap || self.going_away
-    }
-
-    /// When the next paced pose is due: frame t goes out when the audio that
-    /// makes it computable would have arrived, sent at real-time pace from
-    /// the first audio on.
-    fn next_release(&self) -> Option<Instant> {
-        let pose = self.paced.front()?;
-        let first = self.first_audio.unwrap_or_else(Instant::now);
-        Some(first + Duration::from_secs_f64(self.needed_audio_seconds(pose.frame)))
-    }
-
-    fn needed_audio_seconds(&self, frame: u64) -> f64 {
-        (frame + 1 + self.latency_frames as u64) as f64 / self.fps
-    }
-
-    async fn release_due(
-        &mut self,
-        writer: &mut Writer,
-        connection: &Connection<'_>,
-    ) -> Result<(), Stop> {
-        let now = Instant::now();
-        while self.next_release().is_some_and(|at| at <= now)
-            || (self.going_away && !self.paced.is_empty())
-        {
-            let pose = self.paced.pop_front().expect("checked non-empty");
-            self.send_pose(pose, writer, connection).await?;
-        }
-        Ok(())
-    }
-
-    async fn send_pose(
-        &mut self,
-        pose: Pose,
-        writer: &mut Writer,
-        connection: &Connection<'_>,
-    ) -> Result<(), Stop> {
-        let message = match self.start.pose_format {
-            PoseFormat::Json => Message::Text(pose.to_json().into()),
-            PoseFormat::Binary => Message::Binary(pose_binary(&pose).into()),
-        };
-        write(writer, message, connection.limits).await?;
-        let metrics = &connection.state.metrics;
-        metrics.frames.inc();
-        if let Some(arrived) = self.computable_since(pose.frame) {
-            metrics
-                .added_latency
-                .observe(arrived.elapsed().as_secs_f64());
-        }
-        Ok(())
-    }
-
-    /// When the input that made frame `frame` computable arrived.
-    fn computable_since(&mut self, frame: u64) -> Option<Instant> {
-        // Frames are asked for in order, so earlier arrivals are done with.
-        let needed = self.needed_audio_seconds(frame) - 1e-9;
-        while self
-            .arrivals
-            .front()
-            .is_some_and(|&(seconds, _)| seconds < needed)
-        {
-            self.arrivals.pop_front();
-        }
-        self.arrivals.front().map(|&(_, at)| at)
-    }
-
-    async fn on_phase(
-        &mut self,
-        connection: &mut Connection<'_>,
-        writer: &mut Writer,
-    ) -> Result<(), Stop> {
-        let phase = *connection.phase.borrow_and_update();
-        match phase {
-            Phase::Serving => Ok(()),
-            Phase::Draining => {
-                if !self.going_away {
-                    self.going_away = true;
-                    let grace = connection.state.config.grace_seconds;
-                    write(
-                        writer,
-                        Message::Text(going_away_json(grace).into()),
-                        connection.limits,
-                    )
-                    .await?;
-                    self.close_input();
-                    self.release_due(writer, connection).await?;
-                }
-                Ok(())
-            }
-            Phase::Closing => {
-                warn!("grace period over before the session finished");
-                Err(Fault::new(
-                    ErrorCode::GoingAway,
-                    "the server is shutting down and the grace period is over",
-                )
-                .into())
-            }
-        }
-    }
-}
-
-/// The client's view of a failure inside the engine; internal detail stays
-/// in the log.
-fn failure_fault(failure: SessionFailure) -> Fault {
-    match failure {
-        SessionFailure::Input(SessionError::AfterEnd) => {
-            Fault::new(ErrorCode::AfterEnd, SessionError::AfterEnd.to_string())
-        }
-        SessionFailure::Input(error) => Fault::new(ErrorCode::BadWords, error.to_string()),
-        SessionFailure::Inference(detail) => {
-            warn!(%detail, "inference failed");
-            Fault::new(
-                ErrorCode::Internal,
-                "inference failed; the server log has the details",
-            )
         }
     }
 }
