@@ -46,7 +46,10 @@ def main(argv: list[str] | None = None) -> None:
         "recordings with a TextGrid beside them are left out, as the real-voice validation set",
     )
     parser.add_argument(
-        "--real-share", type=float, default=0.15, help="share of training clips spoken by a real recording (0: none)"
+        "--real-share",
+        type=float,
+        default=0.0,
+        help="share of training clips spoken by a real recording (default 0: TTS voices only, like the default model)",
     )
     args = parser.parse_args(argv)
     if not args.skeleton.is_file():
