@@ -26,8 +26,18 @@ import urllib.request
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-STAGES = ["input_queue", "wait_for_tick", "tick", "delivery", "pacing_hold", "encode", "write"]
-BUCKET = re.compile(r'^recell_frame_stage_seconds_bucket\{stage="(\w+)",le="([^"]+)"\} (\S+)$')
+STAGES = [
+    "input_queue",
+    "audio_hold",
+    "wait_for_tick",
+    "wait_after_end",
+    "tick",
+    "delivery",
+    "pacing_hold",
+    "encode",
+    "write",
+]
+BUCKET = re.compile(r'^recell_frame_stage_seconds_bucket\{le="([^"]+)",stage="(\w+)"\} (\S+)$')
 
 
 def buckets(metrics_url: str) -> dict[str, list[tuple[float, float]]]:
@@ -37,8 +47,8 @@ def buckets(metrics_url: str) -> dict[str, list[tuple[float, float]]]:
     found: dict[str, list[tuple[float, float]]] = {stage: [] for stage in STAGES}
     for line in text.splitlines():
         match = BUCKET.match(line)
-        if match and match[1] in found:
-            found[match[1]].append((float(match[2]), float(match[3])))
+        if match and match[2] in found:
+            found[match[2]].append((float(match[1]), float(match[3])))
     return found
 
 
@@ -73,7 +83,7 @@ def run_load(args: argparse.Namespace, sessions: int) -> dict:
             command += ["--wav", str(args.wav)]
         if args.pin is not None:
             command = ["taskset", "-c", str(args.pin), *command]
-        subprocess.run(command, check=True, stdout=subprocess.DEVNULL)
+        subprocess.run(command, check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
         return json.loads(report.read_text())
 
 

@@ -60,6 +60,9 @@ pub struct StepTimes {
     /// The tick that ran the step began and ended.
     pub tick_started: Instant,
     pub tick_ended: Instant,
+    /// The step was due only once input ended: the session's last steps,
+    /// which `end` makes due together and which then run one per tick.
+    pub after_end: bool,
 }
 
 impl Sink for Sender<Event> {
@@ -265,6 +268,9 @@ struct WorkerLoop {
     inbox: Receiver<Command>,
     live: Vec<Live>,
     batcher: Batcher,
+    /// Per live session, whether its due step is one only `end` made due
+    /// (kept between ticks to spare an allocation).
+    after_end: Vec<bool>,
     observer: Arc<dyn TickObserver>,
     batch_window: Duration,
     open: bool,
@@ -284,6 +290,7 @@ impl WorkerLoop {
             inbox,
             live: Vec::new(),
             batcher: Batcher::default(),
+            after_end: Vec::new(),
             observer: options.observer.clone(),
             batch_window: options.batch_window,
             open: true,
@@ -405,6 +412,9 @@ impl WorkerLoop {
     }
 
     fn step_batch(&mut self) {
+        let mut after_end = std::mem::take(&mut self.after_end);
+        after_end.clear();
+        after_end.extend(self.live.iter().map(|l| l.session.due_step_needs_end()));
         let mut sessions: Vec<&mut Session> =
             self.live.iter_mut().map(|l| &mut l.session).collect();
         let started = Instant::now();
@@ -413,7 +423,7 @@ impl WorkerLoop {
             Ok(steps) => {
                 let ended = Instant::now();
                 self.observer.tick(steps, ended - started);
-                self.stamp_stepped(started, ended);
+                self.stamp_stepped(&after_end, started, ended);
             }
             Err(error) => {
                 // A graph that fails fails every session of the batch alike.
@@ -423,18 +433,21 @@ impl WorkerLoop {
                 }
             }
         }
+        self.after_end = after_end;
     }
 
     /// A tick steps every session that had a step due: each keeps the
-    /// tick's times for the poses it completed, and stays due (since the same
-    /// input) while it has more steps to run.
-    fn stamp_stepped(&mut self, tick_started: Instant, tick_ended: Instant) {
-        for live in &mut self.live {
+    /// tick's times for the poses it completed (`after_end` as it was before
+    /// the tick), and stays due (since the same input) while it has more
+    /// steps to run.
+    fn stamp_stepped(&mut self, after_end: &[bool], tick_started: Instant, tick_ended: Instant) {
+        for (live, &after_end) in self.live.iter_mut().zip(after_end) {
             if let Some(due) = live.due_since {
                 live.stepped = Some(StepTimes {
                     due,
                     tick_started,
                     tick_ended,
+                    after_end,
                 });
                 live.due_since = live.session.has_due_step().then_some(due);
             }

@@ -115,32 +115,38 @@ async fn a_session_gives_exactly_what_generate_gives() {
 /// Where the frames of the one session a server served spent their time:
 /// every audio chunk passed the input queue, every frame each stage of its
 /// path (its last step runs once `end` is in, so every pose comes from a
-/// step), and the stages of a frame lie within the latency it added.
+/// step), waiting for its tick before or after `end`; and the stages of a
+/// frame add up to the latency it added.
 async fn assert_stages_account_for_the_latency(server: &TestServer, frames: usize, chunks: usize) {
     let input_queue = stage_metric(server, "count", "input_queue").await;
     assert_eq!(input_queue, chunks as f64);
     let mut in_stages = 0.0;
-    for stage in FRAME_STAGES {
+    for stage in ["tick", "delivery", "pacing_hold", "encode", "write"] {
         let count = stage_metric(server, "count", stage).await;
         assert_eq!(count, frames as f64, "{stage}");
         in_stages += stage_metric(server, "sum", stage).await;
     }
+    let (live, tail) = (
+        stage_metric(server, "count", "wait_for_tick").await,
+        stage_metric(server, "count", "wait_after_end").await,
+    );
+    // The model looks 34 frames ahead: those are the steps `end` makes due.
+    assert_eq!((live + tail, tail), (frames as f64, 34.0));
+    assert_eq!(
+        stage_metric(server, "count", "audio_hold").await,
+        frames as f64
+    );
+    for stage in ["audio_hold", "wait_for_tick", "wait_after_end"] {
+        in_stages += stage_metric(server, "sum", stage).await;
+    }
+    // One frame's stages run back to back from the arrival of its audio to
+    // its pose written: together they are the latency it added.
     let added = server.metric("recell_added_latency_seconds_sum").await;
     assert!(
-        in_stages > 0.0 && in_stages <= added,
+        in_stages > 0.0 && (in_stages - added).abs() < 1e-6 * frames as f64,
         "{in_stages} s in stages, {added} s added"
     );
 }
-
-/// The stages every frame passes, in order (`input_queue` counts chunks).
-const FRAME_STAGES: [&str; 6] = [
-    "wait_for_tick",
-    "tick",
-    "delivery",
-    "pacing_hold",
-    "encode",
-    "write",
-];
 
 async fn stage_metric(server: &TestServer, part: &str, stage: &str) -> f64 {
     let name = format!("recell_frame_stage_seconds_{part}{{stage=\"{stage}\"}}");

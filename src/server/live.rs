@@ -296,14 +296,23 @@ impl Live {
         let written = Instant::now();
         let metrics = &connection.state.metrics;
         metrics.frames.inc();
-        if let Some(arrived) = self.computable_since(pose.frame) {
+        let arrived = self.computable_since(pose.frame);
+        if let Some(arrived) = arrived {
             metrics
                 .added_latency
                 .observe((written - arrived).as_secs_f64());
         }
         if let Some(stepped) = outgoing.stepped {
+            if let Some(arrived) = arrived {
+                let hold = stepped.due.saturating_duration_since(arrived.into_std());
+                metrics.stage(Stage::AudioHold, hold);
+            }
             let received = outgoing.received.into_std();
-            metrics.stage(Stage::WaitForTick, stepped.tick_started - stepped.due);
+            let wait = match stepped.after_end {
+                true => Stage::WaitAfterEnd,
+                false => Stage::WaitForTick,
+            };
+            metrics.stage(wait, stepped.tick_started - stepped.due);
             metrics.stage(Stage::Tick, stepped.tick_ended - stepped.tick_started);
             let delivery = received.saturating_duration_since(stepped.tick_ended);
             metrics.stage(Stage::Delivery, delivery);

@@ -25,16 +25,25 @@ struct Reason {
 }
 
 /// The stages of one frame's path through the server, in order: its audio
-/// reaches the engine, the step it completes waits for and runs in a tick,
-/// the pose reaches the session's task, waits for its release time, is
-/// encoded and written. A frame's added latency is about their sum.
+/// reaches the engine and makes its step due, the step waits for and runs in
+/// a tick, the pose reaches the session's task, waits for its release time,
+/// is encoded and written. A frame's added latency is the sum of its stages
+/// (`InputQueue`, counted per chunk, is part of `AudioHold`).
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Stage {
     /// An audio chunk between the session's task and the engine thread applying it.
     InputQueue,
+    /// The audio that made the frame computable arrived until its step fell
+    /// due: the input queue, and the audio the resampler holds back (its
+    /// delay) when the client sends another rate than the model's.
+    AudioHold,
     /// The step due (its input applied) until the tick that runs it starts:
     /// the batch window and ticks running before it.
     WaitForTick,
+    /// The same for the steps that only `end` makes due, the session's last
+    /// frames, which then run one per tick: kept apart, so that the waits of
+    /// live frames are not hidden among them.
+    WaitAfterEnd,
     /// The tick that ran the step (every session of its batch).
     Tick,
     /// The tick's end until the session's task has the pose.
@@ -48,9 +57,11 @@ pub enum Stage {
 }
 
 impl Stage {
-    pub const ALL: [Stage; 7] = [
+    pub const ALL: [Stage; 9] = [
         Stage::InputQueue,
+        Stage::AudioHold,
         Stage::WaitForTick,
+        Stage::WaitAfterEnd,
         Stage::Tick,
         Stage::Delivery,
         Stage::PacingHold,
@@ -61,7 +72,9 @@ impl Stage {
     pub fn name(self) -> &'static str {
         match self {
             Stage::InputQueue => "input_queue",
+            Stage::AudioHold => "audio_hold",
             Stage::WaitForTick => "wait_for_tick",
+            Stage::WaitAfterEnd => "wait_after_end",
             Stage::Tick => "tick",
             Stage::Delivery => "delivery",
             Stage::PacingHold => "pacing_hold",

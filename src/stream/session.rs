@@ -486,6 +486,12 @@ impl Session {
         self.warnings.drain(..)
     }
 
+    /// Whether the due step is one that only the end of input made due: its
+    /// window reaches past the audio, where zeros stand in for the future.
+    pub fn due_step_needs_end(&self) -> bool {
+        self.due_step_frames().is_some() && self.next_step + self.model.bundle.future >= self.frames
+    }
+
     /// Whether the stream has ended and every pose has been computed.
     pub fn is_complete(&self) -> bool {
         self.total_steps() == Some(self.next_step)
