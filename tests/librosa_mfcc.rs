@@ -6,7 +6,7 @@ use std::path::Path;
 use std::sync::Arc;
 
 use recell::array::Matrix;
-use recell::audio::{MfccConfig, MfccPlan, mfcc_matrix, read_wav};
+use recell::audio::{MfccConfig, MfccPlan, StreamResampler, mfcc_matrix, read_wav};
 
 fn correlation(a: &[f64], b: &[f64]) -> f64 {
     let n = a.len() as f64;
@@ -70,13 +70,30 @@ fn matches_librosa_on_the_same_24k_samples() {
     }
 }
 
+/// Through our resampler, 48 kHz speech becomes soxr's 24 kHz samples (the
+/// ones librosa's MFCC is given above), 40 samples (1.7 ms) later: the delay
+/// our causal downsampler leaves in (src/audio/resample.rs). What differs is
+/// the filters' roll-off near 12 kHz, far above the MFCC's 8 kHz.
 #[test]
-fn matches_librosa_from_48k_through_our_resampler() {
+fn our_48k_resampling_is_soxrs_a_filter_delay_later() {
+    const LAG: usize = 40;
     for name in ["bobby", "mary"] {
-        let agreement = compare(
-            &format!("tests/data/speech/{name}.wav"),
-            &format!("tests/data/librosa/{name}_mfcc.npy"),
-        );
-        assert!(agreement.min_correlation > 0.999, "{name}");
+        let input = read_wav(Path::new(&format!("tests/data/speech/{name}.wav"))).unwrap();
+        let soxr = read_wav(Path::new(&format!("tests/data/speech/{name}_24k_f32.wav"))).unwrap();
+        let mut resampler = StreamResampler::new(input.sample_rate, 24000).unwrap();
+        let mut ours = Vec::new();
+        resampler.push(&input.samples, &mut ours);
+        resampler.finish(&mut ours);
+        // We emit floor(n / 2) samples, soxr rounds up.
+        assert_eq!(ours.len(), input.samples.len() / 2, "{name}");
+        assert!(soxr.samples.len() - ours.len() <= 1, "{name}");
+        let pairs = ours[LAG..].iter().zip(&soxr.samples);
+        let (error, energy) = pairs.fold((0.0, 0.0), |(error, energy), (&a, &b)| {
+            let (a, b) = (f64::from(a), f64::from(b));
+            (error + (a - b).powi(2), energy + b * b)
+        });
+        let error_db = 10.0 * (error / energy).log10();
+        println!("{name}: our samples {LAG} later against soxr's: error {error_db:.1} dB");
+        assert!(error_db < -30.0, "{name}: {error_db:.1} dB");
     }
 }
