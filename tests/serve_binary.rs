@@ -68,6 +68,22 @@ fn limits_are_read_from_the_environment_too() {
     assert!(said.contains("--max-sessions must be at least 1"), "{said}");
 }
 
+#[test]
+fn a_cpu_limit_outside_zero_to_one_is_refused() {
+    for limit in ["1.01", "-0.1"] {
+        let output = Command::new(BINARY)
+            .args(["serve", "--check", &format!("--max-cpu-load={limit}")])
+            .output()
+            .unwrap();
+        assert!(!output.status.success());
+        let said = String::from_utf8(output.stderr).unwrap();
+        assert!(
+            said.contains(&format!("--max-cpu-load {limit} must lie within 0..=1")),
+            "{said}"
+        );
+    }
+}
+
 #[tokio::test]
 async fn json_logs_carry_a_span_per_session_and_sigterm_drains() {
     let mut server = ServerProcess::start(&["--log-format", "json"]);

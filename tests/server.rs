@@ -33,7 +33,13 @@ fn model() -> Arc<Model> {
         .clone()
 }
 
+/// A server in this process, beside the other tests' servers: its CPU time
+/// is theirs too, so admission by measured load is off unless a test sets it.
 async fn server(flags: &[&str]) -> TestServer {
+    let mut flags = flags.to_vec();
+    if !flags.contains(&"--max-cpu-load") {
+        flags.extend(["--max-cpu-load", "0"]);
+    }
     let config = ServerConfig::from_flags(flags).unwrap();
     TestServer::start(config, model()).await
 }
@@ -443,6 +449,33 @@ async fn the_session_after_the_last_slot_is_refused_with_server_full() {
             .await,
         1.0
     );
+    server.stop().await;
+}
+
+/// With a CPU limit below what one session costs, the server holds one
+/// session at a time: the first is always admitted, the next is refused with
+/// `server_full` naming the limit, and `/readyz` says full while it is open.
+#[tokio::test]
+async fn a_cpu_limit_below_one_session_holds_one_session_at_a_time() {
+    let server = server(&["--max-cpu-load", "0.001"]).await;
+    assert_eq!(http_get(server.addr, "/readyz").await.0, 200);
+    let (mut first, _) = Client::open(&server.url(), example("start.json")).await;
+    assert_eq!(
+        http_get(server.addr, "/readyz").await,
+        (503, "full\n".to_string())
+    );
+    let transcript = Client::connect(&server.url()).await.until_closed().await;
+    let error = transcript.error().unwrap();
+    assert_eq!(error["code"], "server_full");
+    let message = error["message"].as_str().unwrap();
+    assert!(
+        message.contains("--max-cpu-load") && message.contains("holds 0 sessions"),
+        "{message}"
+    );
+    assert_eq!(transcript.closed, Closed::Code(4029));
+    first.send_example("end.json").await;
+    first.until_closed().await;
+    Client::open(&server.url(), example("start.json")).await;
     server.stop().await;
 }
 

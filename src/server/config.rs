@@ -75,6 +75,12 @@ pub struct Limits {
     /// Sessions served at once; one more is refused with `server_full`.
     #[arg(long, env = "RECELL_MAX_SESSIONS", default_value_t = 128)]
     pub max_sessions: usize,
+    /// Admission by measured load: a new session is refused with
+    /// `server_full` (and `/readyz` answers 503) when the sessions open plus
+    /// one, at the CPU share one session is measured to cost, would load the
+    /// CPUs the server may use beyond this fraction. 0 turns it off.
+    #[arg(long, env = "RECELL_MAX_CPU_LOAD", default_value_t = 0.7)]
+    pub max_cpu_load: f64,
     /// Largest WebSocket message accepted, in bytes.
     #[arg(long, env = "RECELL_MAX_MESSAGE_BYTES", default_value_t = 1 << 20)]
     pub max_message_bytes: usize,
@@ -143,6 +149,13 @@ impl Limits {
             (
                 self.max_sessions == 0,
                 "--max-sessions must be at least 1".to_string(),
+            ),
+            (
+                !(0.0..=1.0).contains(&self.max_cpu_load),
+                format!(
+                    "--max-cpu-load {} must lie within 0..=1 (a share of the CPUs; 0 is off)",
+                    self.max_cpu_load
+                ),
             ),
             (
                 self.outbound_queue < MIN_OUTBOUND_QUEUE,

@@ -6,6 +6,7 @@
 //! start, at 0, so that dashboards and alerts see the series before the first
 //! event.
 
+use std::sync::atomic::AtomicU64;
 use std::time::Duration;
 
 use prometheus_client::encoding::EncodeLabelSet;
@@ -16,6 +17,7 @@ use prometheus_client::metrics::histogram::{Histogram, exponential_buckets};
 use prometheus_client::registry::Registry;
 
 use super::admission::Refusal;
+use super::capacity::Reading;
 use super::protocol::ErrorCode;
 use crate::engine::TickObserver;
 
@@ -109,6 +111,8 @@ pub struct Metrics {
     batch_size: Histogram,
     step_duration: Histogram,
     stages: StageHistograms,
+    cpu_load: Gauge<f64, AtomicU64>,
+    session_capacity: Gauge,
 }
 
 impl Metrics {
@@ -126,6 +130,8 @@ impl Metrics {
             batch_size: Histogram::new(exponential_buckets(1.0, 2.0, 10)),
             step_duration: Histogram::new(exponential_buckets(0.0001, 2.0, 14)),
             stages: Family::new_with_constructor(stage_buckets),
+            cpu_load: Gauge::default(),
+            session_capacity: Gauge::default(),
         };
         metrics.register();
         metrics.start_every_reason_at_zero();
@@ -175,6 +181,11 @@ impl Metrics {
         let stages =
             "Per frame: time spent in each stage of its path (input_queue per audio chunk)";
         registry.register("frame_stage_seconds", stages, self.stages.clone());
+        let load =
+            "CPU time per second over the last 2 s, as a share of the CPUs the server may use";
+        registry.register("cpu_load", load, self.cpu_load.clone());
+        let capacity = "Sessions the measured load admits (--max-cpu-load at the measured share)";
+        registry.register("session_capacity", capacity, self.session_capacity.clone());
     }
 
     pub fn started(&self) {
@@ -200,6 +211,12 @@ impl Metrics {
         self.stages
             .get_or_create(&label)
             .observe(duration.as_secs_f64());
+    }
+
+    pub fn load(&self, reading: Reading) {
+        self.cpu_load.set(reading.load);
+        self.session_capacity
+            .set(reading.capacity.min(i64::MAX as usize) as i64);
     }
 
     /// The Prometheus text exposition.

@@ -1,11 +1,11 @@
 //! The network server (`recell serve`): axum routes for the `recell.v1`
 //! WebSocket stream and the operational endpoints, admission (API keys,
-//! Origin allow-list, session slots), and graceful shutdown. The model runs
+//! Origin allow-list, session slots, measured load), and graceful shutdown. The model runs
 //! on the engine's threads; this module only moves messages and enforces
 //! limits, so it never blocks the async runtime.
 //!
 //! Routes: `/v1/stream` (WebSocket, see proto/PROTOCOL.md), `/healthz`
-//! (alive), `/readyz` (serving and a slot free, else 503), `/metrics`
+//! (alive), `/readyz` (serving with room for a session, else 503), `/metrics`
 //! (Prometheus text), `/v1/model` (bundle and skeleton), and `/` (the web/
 //! folder).
 //!
@@ -15,6 +15,7 @@
 //! running when the grace period is over get an error and are closed.
 
 pub mod admission;
+pub mod capacity;
 pub mod config;
 mod live;
 pub mod metrics;
@@ -24,7 +25,7 @@ mod session;
 use std::future::Future;
 use std::net::SocketAddr;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
+use std::sync::{Arc, Weak};
 use std::time::{Duration, SystemTime, UNIX_EPOCH};
 
 use axum::Router;
@@ -48,6 +49,7 @@ pub use metrics::Metrics;
 use crate::engine::{Engine, EngineOptions};
 use crate::model::Model;
 use crate::stream::RotationFormat;
+use capacity::LoadMeter;
 
 /// Where the server is in its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -66,6 +68,7 @@ pub struct AppState {
     model: ModelInfo,
     metrics: Arc<Metrics>,
     slots: Arc<Semaphore>,
+    load: LoadMeter,
     phase: watch::Sender<Phase>,
     /// Distinguishes this process's session ids from another's.
     instance: String,
@@ -123,8 +126,14 @@ pub async fn run(
         },
     )?;
     let web = web_dir(config.web.as_deref());
+    let lone_session = lone_session_seconds(model.clone()).await?;
+    info!(
+        cpu_share = format!("{lone_session:.3}"),
+        "a lone session's CPU seconds per second, until sessions are measured"
+    );
     let state = Arc::new(AppState {
         slots: Arc::new(Semaphore::new(config.limits.max_sessions)),
+        load: LoadMeter::new(config.limits.max_cpu_load, lone_session),
         phase: watch::Sender::new(Phase::Serving),
         model: ModelInfo::new(&model),
         instance: instance_id(),
@@ -132,6 +141,7 @@ pub async fn run(
         metrics,
         config,
     });
+    tokio::spawn(measure_load(Arc::downgrade(&state)));
     let app = router(state.clone(), web);
     let draining = {
         let state = state.clone();
@@ -157,6 +167,45 @@ pub async fn run(
     wait_for_sessions(&state).await;
     info!("stopped");
     Ok(())
+}
+
+/// See `capacity::lone_session_seconds`; off the runtime's threads.
+async fn lone_session_seconds(model: Arc<Model>) -> anyhow::Result<f64> {
+    let seconds = tokio::task::spawn_blocking(move || capacity::lone_session_seconds(&model));
+    Ok(seconds.await??)
+}
+
+/// Samples the server's load until the server is gone.
+async fn measure_load(state: Weak<AppState>) {
+    let mut every = tokio::time::interval(capacity::SAMPLE_INTERVAL);
+    every.set_missed_tick_behavior(tokio::time::MissedTickBehavior::Delay);
+    loop {
+        every.tick().await;
+        let Some(state) = state.upgrade() else {
+            return;
+        };
+        state.load.sample(state.open_sessions());
+        state.metrics.load(state.load.reading());
+    }
+}
+
+impl AppState {
+    fn open_sessions(&self) -> usize {
+        self.config.limits.max_sessions - self.slots.available_permits()
+    }
+
+    /// Why a new session cannot be served now, if it cannot.
+    fn full(&self) -> Option<session::Full> {
+        if self.slots.available_permits() == 0 {
+            return Some(session::Full::Sessions(self.config.limits.max_sessions));
+        }
+        let open = self.open_sessions();
+        (!self.load.admits(open)).then(|| session::Full::Load {
+            reading: self.load.reading(),
+            cpus: self.load.cpus(),
+            max_load: self.load.max_load(),
+        })
+    }
 }
 
 /// Upgraded connections outlive axum's own graceful shutdown: wait for every
@@ -222,9 +271,19 @@ async fn stream(
     let upgrade = upgrade
         .max_message_size(limits.max_message_bytes)
         .max_frame_size(limits.max_message_bytes);
-    match state.slots.clone().try_acquire_owned() {
+    let permit = match state.full() {
+        Some(full) => Err(full),
+        None => state
+            .slots
+            .clone()
+            .try_acquire_owned()
+            .map_err(|_| session::Full::Sessions(limits.max_sessions)),
+    };
+    match permit {
         Ok(permit) => upgrade.on_upgrade(move |socket| session::serve(socket, state, permit, peer)),
-        Err(_) => upgrade.on_upgrade(move |socket| session::refuse_full(socket, state, peer)),
+        Err(full) => {
+            upgrade.on_upgrade(move |socket| session::refuse_full(socket, state, peer, full))
+        }
     }
 }
 
@@ -233,7 +292,7 @@ async fn readyz(State(state): State<Arc<AppState>>) -> Response {
     if phase != Phase::Serving {
         return (StatusCode::SERVICE_UNAVAILABLE, "draining\n").into_response();
     }
-    if state.slots.available_permits() == 0 {
+    if state.full().is_some() {
         return (StatusCode::SERVICE_UNAVAILABLE, "full\n").into_response();
     }
     "ready\n".into_response()

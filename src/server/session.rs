@@ -47,15 +47,49 @@ pub async fn serve(
     .await
 }
 
-/// Tells a client that there is no slot for it, then closes.
-pub async fn refuse_full(socket: WebSocket, state: Arc<AppState>, peer: SocketAddr) {
-    let max = state.config.limits.max_sessions;
-    info!(%peer, max, "refused: server full");
+/// Why there is no room for another session.
+pub(super) enum Full {
+    /// `--max-sessions` are open.
+    Sessions(usize),
+    /// The measured load leaves no room (`--max-cpu-load`).
+    Load {
+        reading: super::capacity::Reading,
+        cpus: f64,
+        max_load: f64,
+    },
+}
+
+impl Full {
+    fn message(&self) -> String {
+        match self {
+            Self::Sessions(max) => {
+                format!("the server is serving its maximum of {max} sessions; try again later")
+            }
+            Self::Load {
+                reading,
+                cpus,
+                max_load,
+            } => format!(
+                "the server holds {} sessions within its CPU limit ({:.0} % of {cpus} CPU, \
+                 --max-cpu-load) at {:.1} % each ({}), and that many are open; try again later",
+                reading.capacity,
+                max_load * 100.0,
+                reading.share * 100.0,
+                match reading.measured {
+                    true => "measured",
+                    false => "estimated at startup",
+                },
+            ),
+        }
+    }
+}
+
+/// Tells a client that there is no room for it, then closes.
+pub async fn refuse_full(socket: WebSocket, state: Arc<AppState>, peer: SocketAddr, full: Full) {
+    let message = full.message();
+    info!(%peer, %message, "refused: server full");
     state.metrics.rejected(ErrorCode::ServerFull.name());
-    let fault = Fault::new(
-        ErrorCode::ServerFull,
-        format!("the server is serving its maximum of {max} sessions; try again later"),
-    );
+    let fault = Fault::new(ErrorCode::ServerFull, message);
     let (mut writer, _) = socket.split();
     close_with(&mut writer, &fault, state.config.limits.write_timeout()).await;
 }

@@ -1,0 +1,197 @@
+"""Endurance: sessions of varied length start and end throughout a long run
+against one `recell serve`, while the server's memory is sampled.
+
+The script starts the server itself (pinned with --server-cpus), waits for
+/readyz, then keeps --sessions sessions streaming from --workers concurrent
+`recell load` processes (pinned with --load-cpus). Each worker runs one load
+after another, each with a length drawn from --lengths, so that sessions start
+and end at different moments all through the run. Every 10 s it samples the
+server's resident memory (VmRSS). At the end it prints, as Markdown:
+
+- RSS after --warmup seconds and at the end, and their ratio;
+- the p99 added latency of the loads that ended in each --bucket seconds;
+- frames expected, received, missing, duplicated and out of order, sessions
+  refused and failed.
+
+It exits 1 if a frame was lost, duplicated or out of order, if a session
+failed or was refused, or if RSS at the end exceeds RSS after the warmup by
+more than --rss-tolerance. The hour of benches/BENCHMARKS.md:
+
+    python3 benches/soak.py --seconds 3600 --warmup 300 --sessions 16 \\
+        --server-cpus 0 --load-cpus 1 --json benches/results/soak-3600.json
+
+scripts/test runs a 60-second version.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import random
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+import urllib.error
+import urllib.request
+from dataclasses import dataclass, field
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+COUNTS = ("frames_expected", "frames_received", "frames_missing", "frames_duplicated", "frames_out_of_order")
+
+
+@dataclass
+class Soak:
+    started: float
+    rss: list[tuple[float, int]] = field(default_factory=list)
+    loads: list[tuple[float, dict]] = field(default_factory=list)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def add_load(self, report: dict) -> None:
+        with self.lock:
+            self.loads.append((time.monotonic() - self.started, report))
+
+
+def free_port() -> int:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def pinned(cpus: str | None, command: list[str]) -> list[str]:
+    return ["taskset", "-c", cpus, *command] if cpus else command
+
+
+def wait_until_ready(url: str, server: subprocess.Popen, patience: float = 120.0) -> None:
+    deadline = time.monotonic() + patience
+    while time.monotonic() < deadline:
+        if server.poll() is not None:
+            sys.exit(f"error: the server exited with {server.returncode} before it was ready")
+        try:
+            with urllib.request.urlopen(url, timeout=1) as response:
+                if response.status == 200:
+                    return
+        except (urllib.error.URLError, OSError):
+            pass
+        time.sleep(0.2)
+    sys.exit(f"error: {url} did not answer 200 within {patience:.0f} s")
+
+
+def resident_bytes(pid: int) -> int:
+    for line in Path(f"/proc/{pid}/status").read_text().splitlines():
+        if line.startswith("VmRSS:"):
+            return int(line.split()[1]) * 1024
+    raise RuntimeError(f"no VmRSS for process {pid}")
+
+
+def worker(args, url: str, sessions: int, seed: int, deadline: float, soak: Soak, scratch: Path) -> None:
+    """Runs loads back to back until the next one would end past `deadline`."""
+    lengths = random.Random(seed)
+    run = 0
+    while True:
+        length = lengths.choice(args.lengths)
+        if time.monotonic() + length > deadline:
+            return
+        report_path = scratch / f"worker{seed}-{run}.json"
+        command = [str(args.bin), "load", "--url", url, "--sessions", str(sessions), "--duration", str(length)]
+        command += ["--wav", str(args.wav), "--json", str(report_path)]
+        subprocess.run(pinned(args.load_cpus, command), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+        if report_path.is_file():
+            soak.add_load(json.loads(report_path.read_text()))
+        else:
+            soak.add_load({"errors": [f"recell load wrote no report (run {run} of worker {seed})"]})
+        run += 1
+
+
+def summary(args, soak: Soak) -> tuple[str, bool]:
+    warm = next((rss for t, rss in soak.rss if t >= args.warmup), soak.rss[-1][1])
+    end = soak.rss[-1][1]
+    growth = end / warm - 1.0
+    totals = {key: sum(r.get(key, 0) for _, r in soak.loads) for key in COUNTS}
+    refused = sum(r.get("rejected", 0) for _, r in soak.loads)
+    failed = sum(len(r.get("errors", [])) for _, r in soak.loads) - refused
+    lines = [
+        f"{args.seconds:.0f} s, {args.sessions} sessions from {args.workers} workers, lengths {args.lengths} s",
+        "",
+        "| RSS after warm-up (MB) | RSS at the end (MB) | growth |",
+        "|---:|---:|---:|",
+        f"| {warm / 1e6:.1f} | {end / 1e6:.1f} | {growth * 100:+.1f} % |",
+        "",
+        "| loads ending in | loads | p99 added latency, median / largest of the loads (ms) |",
+        "|---|---:|---:|",
+    ]
+    bucket_count = max(1, int(args.seconds // args.bucket))
+    for bucket in range(bucket_count):
+        low, high = bucket * args.bucket, (bucket + 1) * args.bucket
+        p99s = sorted(r["p99_ms"] for t, r in soak.loads if low <= t < high and "p99_ms" in r)
+        if bucket == bucket_count - 1:
+            p99s = sorted(r["p99_ms"] for t, r in soak.loads if t >= low and "p99_ms" in r)
+        middle = f"{p99s[len(p99s) // 2]:.1f} / {p99s[-1]:.1f}" if p99s else "-"
+        lines.append(f"| {low:.0f}-{high:.0f} s | {len(p99s)} | {middle} |")
+    lines += ["", " · ".join(f"{key} {value}" for key, value in totals.items()), f"refused {refused}, failed {failed}"]
+    intact = totals["frames_received"] == totals["frames_expected"] and not any(
+        totals[key] for key in ("frames_missing", "frames_duplicated", "frames_out_of_order")
+    )
+    healthy = intact and refused == 0 and failed == 0 and growth <= args.rss_tolerance
+    return "\n".join(lines), healthy
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--bin", type=Path, default=ROOT / "target/release/recell")
+    parser.add_argument("--seconds", type=float, default=3600)
+    parser.add_argument("--warmup", type=float, default=300, help="seconds before the RSS that the end is held to")
+    parser.add_argument("--sessions", type=int, default=16, help="sessions streaming at once")
+    parser.add_argument("--workers", type=int, default=4, help="concurrent `recell load` processes")
+    parser.add_argument("--lengths", type=float, nargs="+", default=[5, 10, 20, 40, 80], help="session lengths, s")
+    parser.add_argument("--bucket", type=float, default=300, help="seconds per row of the latency table")
+    parser.add_argument("--rss-tolerance", type=float, default=0.05)
+    parser.add_argument("--wav", type=Path, default=ROOT / "tests/data/speech/mary.wav")
+    parser.add_argument("--server-cpus", help="taskset CPU list for the server")
+    parser.add_argument("--load-cpus", help="taskset CPU list for the load generators")
+    parser.add_argument("--json", type=Path, help="also write the samples and reports here")
+    args = parser.parse_args()
+    if args.sessions < args.workers:
+        sys.exit("error: --sessions must be at least --workers (each worker streams its share)")
+    if not args.bin.is_file():
+        sys.exit(f"error: {args.bin} not found (cargo build --release)")
+
+    port = free_port()
+    server = subprocess.Popen(
+        pinned(args.server_cpus, [str(args.bin), "serve", "--addr", f"127.0.0.1:{port}"]),
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        wait_until_ready(f"http://127.0.0.1:{port}/readyz", server)
+        soak = Soak(started=time.monotonic())
+        deadline = soak.started + args.seconds
+        url = f"ws://127.0.0.1:{port}/v1/stream"
+        shares = [args.sessions // args.workers + (i < args.sessions % args.workers) for i in range(args.workers)]
+        with tempfile.TemporaryDirectory() as scratch:
+            threads = [
+                threading.Thread(target=worker, args=(args, url, share, i, deadline, soak, Path(scratch)))
+                for i, share in enumerate(shares)
+            ]
+            for thread in threads:
+                thread.start()
+            while any(thread.is_alive() for thread in threads):
+                soak.rss.append((time.monotonic() - soak.started, resident_bytes(server.pid)))
+                for thread in threads:
+                    thread.join(timeout=10 / len(threads))
+            soak.rss.append((time.monotonic() - soak.started, resident_bytes(server.pid)))
+    finally:
+        server.terminate()
+        server.wait(timeout=60)
+    text, healthy = summary(args, soak)
+    print(text)
+    if args.json:
+        args.json.write_text(json.dumps({"rss": soak.rss, "loads": soak.loads}, indent=1))
+    sys.exit(0 if healthy else 1)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,253 @@
+//! Admission by measured load. What a session costs depends on the machine,
+//! the model and how many sessions share a batch, so the server measures it
+//! instead of trusting a fixed `--max-sessions`: every quarter second it
+//! samples its own CPU time (every thread: the engine's and the runtime's),
+//! and over the last two seconds it knows its load (CPU time per second, as a
+//! share of the CPUs it may use) and the share of one session. A new session
+//! is admitted only while the sessions open plus one, at that share, stay
+//! within `--max-cpu-load`; otherwise the client gets `server_full` and
+//! `/readyz` answers 503, so that a load balancer sends the next client
+//! elsewhere, and admission resumes as soon as the load falls.
+//!
+//! The share of a session falls as sessions are added (a batch shares the
+//! graph calls), so the estimate errs on the safe side and climbs towards the
+//! true capacity as sessions come. A fresh server, with nothing measured yet,
+//! takes the share of a lone session from one model step at batch 1, timed at
+//! startup: dearer than a session among many, so a burst of clients at start
+//! is admitted cautiously too.
+
+use std::collections::VecDeque;
+use std::sync::Mutex;
+use std::time::{Duration, Instant};
+
+use crate::model::{Model, ModelError};
+
+/// How far back the load is measured.
+const WINDOW: Duration = Duration::from_secs(2);
+/// How often the server samples its CPU time.
+pub const SAMPLE_INTERVAL: Duration = Duration::from_millis(250);
+
+pub struct LoadMeter {
+    /// CPUs the process may use (its affinity mask and cgroup quota).
+    cpus: f64,
+    /// The most load admitted, as a share of `cpus`; 0: admission by load is off.
+    max_load: f64,
+    /// One session's share of `cpus` until one is measured.
+    initial_share: f64,
+    window: Mutex<Window>,
+}
+
+#[derive(Default)]
+struct Window {
+    samples: VecDeque<Sample>,
+    load: f64,
+    /// One session's share, once a window with sessions throughout was measured.
+    share: Option<f64>,
+}
+
+#[derive(Debug, Clone, Copy)]
+struct Sample {
+    at: Instant,
+    cpu: Duration,
+    sessions: usize,
+}
+
+/// What the meter knows now, for `/metrics`.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Reading {
+    /// CPU time per second over the window, as a share of the CPUs.
+    pub load: f64,
+    /// One session's share of the CPUs, and whether it was measured (else
+    /// it is the startup estimate).
+    pub share: f64,
+    pub measured: bool,
+    /// Sessions that fit within the load limit at that share.
+    pub capacity: usize,
+}
+
+impl LoadMeter {
+    /// `initial_session_seconds`: CPU seconds a lone session costs per second.
+    pub fn new(max_load: f64, initial_session_seconds: f64) -> Self {
+        let cpus = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
+        Self::with_cpus(cpus, max_load, initial_session_seconds)
+    }
+
+    fn with_cpus(cpus: f64, max_load: f64, initial_session_seconds: f64) -> Self {
+        Self {
+            cpus,
+            max_load,
+            initial_share: initial_session_seconds / cpus,
+            window: Mutex::new(Window::default()),
+        }
+    }
+
+    pub fn cpus(&self) -> f64 {
+        self.cpus
+    }
+
+    pub fn max_load(&self) -> f64 {
+        self.max_load
+    }
+
+    /// Takes one sample of the process's CPU time with `sessions` open.
+    pub fn sample(&self, sessions: usize) {
+        self.record(Instant::now(), process_cpu_time(), sessions);
+    }
+
+    fn record(&self, at: Instant, cpu: Duration, sessions: usize) {
+        let mut window = self.window.lock().expect("no panic while locked");
+        let samples = &mut window.samples;
+        samples.push_back(Sample { at, cpu, sessions });
+        while samples.front().is_some_and(|s| at - s.at > WINDOW) {
+            samples.pop_front();
+        }
+        let first = *samples.front().expect("just pushed");
+        let span = (at - first.at).as_secs_f64();
+        if span < WINDOW.as_secs_f64() / 2.0 {
+            return;
+        }
+        let load = cpu.saturating_sub(first.cpu).as_secs_f64() / span / self.cpus;
+        let fewest = samples.iter().map(|s| s.sessions).min().unwrap_or(0);
+        let mean = samples.iter().map(|s| s.sessions).sum::<usize>() as f64 / samples.len() as f64;
+        window.load = load;
+        // A window with idle moments would make a session look cheaper than it is.
+        if fewest > 0 {
+            window.share = Some(load / mean);
+        }
+    }
+
+    /// Whether one more session fits beside `open` ones.
+    pub fn admits(&self, open: usize) -> bool {
+        open == 0 || open < self.reading().capacity
+    }
+
+    pub fn reading(&self) -> Reading {
+        let window = self.window.lock().expect("no panic while locked");
+        let share = window.share.unwrap_or(self.initial_share);
+        let capacity = if self.max_load == 0.0 {
+            usize::MAX
+        } else {
+            (self.max_load / share).floor() as usize
+        };
+        Reading {
+            load: window.load,
+            share,
+            measured: window.share.is_some(),
+            capacity,
+        }
+    }
+}
+
+/// CPU seconds per second that one session costs alone: the CPU time of
+/// model steps at batch 1 (the dearest a step gets per session), 30 of them
+/// a second. CPU time rather than wall time, so that a machine busy at
+/// startup does not make sessions look dearer than they are.
+pub fn lone_session_seconds(model: &Model) -> Result<f64, ModelError> {
+    let before = thread_cpu_time();
+    let timing = crate::bench::graphs(model, 1, Duration::from_millis(100))?;
+    let per_step = (thread_cpu_time() - before).as_secs_f64() / timing.ticks as f64;
+    Ok(per_step * model.bundle.fps)
+}
+
+/// CPU time used by every thread of this process so far.
+fn process_cpu_time() -> Duration {
+    cpu_time(libc::RUSAGE_SELF)
+}
+
+/// CPU time used by the calling thread so far (the process's elsewhere).
+fn thread_cpu_time() -> Duration {
+    #[cfg(target_os = "linux")]
+    return cpu_time(libc::RUSAGE_THREAD);
+    #[cfg(not(target_os = "linux"))]
+    return cpu_time(libc::RUSAGE_SELF);
+}
+
+fn cpu_time(who: libc::c_int) -> Duration {
+    // SAFETY: getrusage only writes the struct it is given.
+    let usage = unsafe {
+        let mut usage = std::mem::zeroed::<libc::rusage>();
+        libc::getrusage(who, &mut usage);
+        usage
+    };
+    let time = |t: libc::timeval| Duration::new(t.tv_sec as u64, t.tv_usec as u32 * 1000);
+    time(usage.ru_utime) + time(usage.ru_stime)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Samples every quarter second from `from` to `to` seconds after
+    /// `origin`, the process having used `cpu_per_second` CPU seconds per
+    /// second since `origin`, with `sessions` open.
+    fn feed(
+        meter: &LoadMeter,
+        origin: Instant,
+        (from, to): (f64, f64),
+        cpu_per_second: f64,
+        sessions: usize,
+    ) {
+        for quarter in (from * 4.0) as u32..=(to * 4.0) as u32 {
+            let elapsed = quarter as f64 / 4.0;
+            let at = origin + Duration::from_secs_f64(elapsed);
+            meter.record(
+                at,
+                Duration::from_secs_f64(elapsed * cpu_per_second),
+                sessions,
+            );
+        }
+    }
+
+    #[test]
+    fn a_fresh_server_admits_by_the_share_of_a_lone_session() {
+        // One CPU, a limit of 70 %, a lone session costing 6 % of it: 11 fit.
+        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.06);
+        assert_eq!(meter.reading().capacity, 11);
+        assert!(meter.admits(0) && meter.admits(10));
+        assert!(!meter.admits(11));
+    }
+
+    #[test]
+    fn the_measured_share_replaces_the_initial_one() {
+        // Two CPUs, 20 sessions using 0.5 CPU seconds per second: 1.25 % each.
+        let meter = LoadMeter::with_cpus(2.0, 0.7, 0.06);
+        feed(&meter, Instant::now(), (0.0, 3.0), 0.5, 20);
+        let reading = meter.reading();
+        assert!((reading.load - 0.25).abs() < 1e-9, "{reading:?}");
+        assert_eq!(reading.capacity, 56);
+        assert!(meter.admits(55) && !meter.admits(56));
+    }
+
+    #[test]
+    fn idle_moments_in_the_window_leave_the_share_as_it_was() {
+        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.06);
+        let origin = Instant::now();
+        feed(&meter, origin, (0.0, 1.0), 0.01, 0);
+        feed(&meter, origin, (1.25, 2.25), 0.01, 5);
+        assert_eq!(
+            meter.reading().capacity,
+            11,
+            "a window with no session counts nothing"
+        );
+    }
+
+    #[test]
+    fn zero_turns_admission_by_load_off() {
+        let meter = LoadMeter::with_cpus(1.0, 0.0, 0.06);
+        feed(&meter, Instant::now(), (0.0, 3.0), 1.0, 10);
+        assert!(meter.admits(100_000));
+    }
+
+    #[test]
+    fn the_process_cpu_time_grows_with_work() {
+        let (before, started) = (process_cpu_time(), Instant::now());
+        let mut x = 0u64;
+        while process_cpu_time() - before < Duration::from_millis(10) {
+            x = std::hint::black_box(x.wrapping_mul(6364136223846793005).wrapping_add(1));
+            assert!(
+                started.elapsed() < Duration::from_secs(60),
+                "CPU time stood still"
+            );
+        }
+    }
+}
