@@ -149,6 +149,28 @@ class Run:
         self.best_ae, self.best = state.get("best_ae"), state.get("best")  # absent before selection existed
         print(f"resuming {self.out} at {self.stage} epoch {self.epoch}", flush=True)
 
+    def take_auto_encoder(self, source: Path) -> None:
+        """Starts ReCell from the trained auto-encoder of `source`, a run on the same data (its
+        arrays' manifest equals this corpus's, so the codec and the latents are the same): this
+        run skips its own auto-encoder epochs. A run resumed past its start keeps what it has."""
+        if (self.stage, self.epoch) != ("ae", 0):
+            return
+        manifest = source / "arrays" / "manifest.json"
+        try:
+            same_data = json.loads(manifest.read_text()) == self.corpus.manifest
+            state = torch.load(source / "checkpoint.pt", weights_only=False)
+        except (OSError, json.JSONDecodeError) as error:
+            raise DataError(f"--ae-from {source}: not a training run ({error})") from error
+        if not same_data:
+            raise DataError(f"--ae-from {source}: trained on other data ({manifest} differs from this corpus's)")
+        if state["stage"] == "ae":
+            raise DataError(f"--ae-from {source}: its auto-encoder is still training (epoch {state['epoch']})")
+        self.ae.load_state_dict(state["ae"])
+        self.best_ae = state["best_ae"]
+        self.stage, self.epoch = "recell", 0
+        self.save_checkpoint()
+        print(f"auto-encoder of {source} (its epoch {self.best_ae['epoch']}); training ReCell only", flush=True)
+
     def log(self, **record) -> None:
         with (self.out / "log.jsonl").open("a") as log:
             log.write(json.dumps(record) + "\n")
@@ -420,6 +442,12 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--out", type=Path, required=True, help="run folder (created; resumed if it holds a run)")
     parser.add_argument("--config", type=Path, help="JSON file of TrainConfig settings to override")
     parser.add_argument("--set", nargs="*", default=[], metavar="NAME=VALUE", help="override single settings")
+    parser.add_argument(
+        "--ae-from",
+        type=Path,
+        metavar="RUN",
+        help="start from the trained auto-encoder of RUN (a run on the same data) and train ReCell only",
+    )
     args = parser.parse_args(argv)
     try:
         run_training(args)
@@ -442,6 +470,8 @@ def run_training(args) -> Path:
     corpus = data_module.load(data_module.prepare(args.data, args.out / "arrays"))
     run = Run(args.out, corpus, config)
     run.resume()
+    if args.ae_from is not None:
+        run.take_auto_encoder(args.ae_from)
     run.train_ae()
     run.train_recell()
     plot_losses(args.out)

@@ -73,6 +73,27 @@ def test_training_is_deterministic(tiny_corpus, run, tmp_path):
         assert np.array_equal(value.numpy(), second.recell.state_dict()[name].numpy()), name
 
 
+def test_a_run_can_start_from_another_runs_auto_encoder(run, tmp_path):
+    out = tmp_path / "recell-only"
+    train_main(["--data", str(run / "arrays"), "--out", str(out), "--ae-from", str(run), "--set", *TINY])
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert [(r["stage"], r["epoch"]) for r in records] == [("recell", 1), ("recell", 2)]
+    first, second = Trained.load(run / "weights.pt"), Trained.load(out / "weights.pt")
+    for name, value in first.ae.state_dict().items():
+        assert np.array_equal(value.numpy(), second.ae.state_dict()[name].numpy()), name
+    assert second.weights["provenance"]["selected_ae_epoch"] == first.weights["provenance"]["selected_ae_epoch"]
+
+
+def test_an_auto_encoder_from_other_data_is_refused(run, tiny_corpus, tmp_path):
+    other = tmp_path / "other-run"
+    shutil.copytree(run, other)
+    manifest = json.loads((other / "arrays" / "manifest.json").read_text())
+    manifest["fps"] = 25
+    (other / "arrays" / "manifest.json").write_text(json.dumps(manifest))
+    with pytest.raises(SystemExit, match="trained on other data"):
+        train_main(["--data", str(run / "arrays"), "--out", str(tmp_path / "new"), "--ae-from", str(other)])
+
+
 def test_bundle_graphs_equal_pytorch(bundle, run):
     trained = Trained.load(bundle / "weights.pt")
     features = add_transcript_flag(np.load(next((run / "arrays" / "trn").glob("*.speech.npy"))))
