@@ -17,8 +17,9 @@ It exits 1 if a frame was lost, duplicated or out of order, if a session
 failed or was refused, or if RSS at the end exceeds RSS after the warmup by
 more than --rss-tolerance. The hour of benches/BENCHMARKS.md:
 
-    python3 benches/soak.py --seconds 3600 --warmup 300 --sessions 16 \\
-        --server-cpus 0 --load-cpus 1 --json benches/results/soak-3600.json
+    python3 benches/soak.py --seconds 3600 --warmup 300 --sessions 35 --workers 5 \\
+        --server-cpus 0 --load-cpus 1 --serve-flags "--max-cpu-load 0" \\
+        --json benches/results/soak-3600.json
 
 scripts/test runs a 60-second version.
 """
@@ -153,6 +154,7 @@ def main() -> None:
     parser.add_argument("--server-cpus", help="taskset CPU list for the server")
     parser.add_argument("--load-cpus", help="taskset CPU list for the load generators")
     parser.add_argument("--json", type=Path, help="also write the samples and reports here")
+    parser.add_argument("--serve-flags", default="", help="more flags for `recell serve`, e.g. '--max-cpu-load 0'")
     args = parser.parse_args()
     if args.sessions < args.workers:
         sys.exit("error: --sessions must be at least --workers (each worker streams its share)")
@@ -161,7 +163,7 @@ def main() -> None:
 
     port = free_port()
     server = subprocess.Popen(
-        pinned(args.server_cpus, [str(args.bin), "serve", "--addr", f"127.0.0.1:{port}"]),
+        pinned(args.server_cpus, [str(args.bin), "serve", "--addr", f"127.0.0.1:{port}", *args.serve_flags.split()]),
         stdout=subprocess.DEVNULL,
         stderr=subprocess.DEVNULL,
     )
