@@ -127,7 +127,8 @@ impl LoadMeter {
         let capacity = if self.max_load == 0.0 {
             usize::MAX
         } else {
-            (self.max_load / share).floor() as usize
+            // The epsilon keeps 0.7 / 0.0125 at 56, not 55.99... floored.
+            (self.max_load / share + 1e-9).floor() as usize
         };
         Reading {
             load: window.load,

@@ -39,7 +39,7 @@ use axum::serve::ListenerExt;
 use serde::Deserialize;
 use serde_json::json;
 use tokio::net::TcpListener;
-use tokio::sync::{Semaphore, watch};
+use tokio::sync::{OwnedSemaphorePermit, Semaphore, watch};
 use tower_http::services::ServeDir;
 use tracing::{info, warn};
 
@@ -194,17 +194,30 @@ impl AppState {
         self.config.limits.max_sessions - self.slots.available_permits()
     }
 
-    /// Why a new session cannot be served now, if it cannot.
-    fn full(&self) -> Option<session::Full> {
-        if self.slots.available_permits() == 0 {
-            return Some(session::Full::Sessions(self.config.limits.max_sessions));
+    /// Why one more session cannot be served beside `open` others, if it cannot.
+    fn no_room(&self, open: usize) -> Option<session::Full> {
+        let max_sessions = self.config.limits.max_sessions;
+        if open >= max_sessions {
+            return Some(session::Full::Sessions(max_sessions));
         }
-        let open = self.open_sessions();
         (!self.load.admits(open)).then(|| session::Full::Load {
             reading: self.load.reading(),
             cpus: self.load.cpus(),
             max_load: self.load.max_load(),
         })
+    }
+
+    /// A session slot, if there is room for one more session. The slot is
+    /// taken first and the load judged with it counted, so that clients
+    /// arriving together cannot all pass on the same count.
+    fn admit_session(self: &Arc<Self>) -> Result<OwnedSemaphorePermit, session::Full> {
+        let max_sessions = self.config.limits.max_sessions;
+        let permit = (self.slots.clone().try_acquire_owned())
+            .map_err(|_| session::Full::Sessions(max_sessions))?;
+        match self.no_room(self.open_sessions() - 1) {
+            Some(full) => Err(full),
+            None => Ok(permit),
+        }
     }
 }
 
@@ -271,15 +284,7 @@ async fn stream(
     let upgrade = upgrade
         .max_message_size(limits.max_message_bytes)
         .max_frame_size(limits.max_message_bytes);
-    let permit = match state.full() {
-        Some(full) => Err(full),
-        None => state
-            .slots
-            .clone()
-            .try_acquire_owned()
-            .map_err(|_| session::Full::Sessions(limits.max_sessions)),
-    };
-    match permit {
+    match state.admit_session() {
         Ok(permit) => upgrade.on_upgrade(move |socket| session::serve(socket, state, permit, peer)),
         Err(full) => {
             upgrade.on_upgrade(move |socket| session::refuse_full(socket, state, peer, full))
@@ -292,7 +297,7 @@ async fn readyz(State(state): State<Arc<AppState>>) -> Response {
     if phase != Phase::Serving {
         return (StatusCode::SERVICE_UNAVAILABLE, "draining\n").into_response();
     }
-    if state.full().is_some() {
+    if state.no_room(state.open_sessions()).is_some() {
         return (StatusCode::SERVICE_UNAVAILABLE, "full\n").into_response();
     }
     "ready\n".into_response()
