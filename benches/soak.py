@@ -127,9 +127,9 @@ def summary(args, soak: Soak) -> tuple[str, bool]:
     bucket_count = max(1, int(args.seconds // args.bucket))
     for bucket in range(bucket_count):
         low, high = bucket * args.bucket, (bucket + 1) * args.bucket
-        p99s = sorted(r["p99_ms"] for t, r in soak.loads if low <= t < high and "p99_ms" in r)
-        if bucket == bucket_count - 1:
-            p99s = sorted(r["p99_ms"] for t, r in soak.loads if t >= low and "p99_ms" in r)
+        # The last row also takes the loads that ended after the deadline.
+        until = float("inf") if bucket == bucket_count - 1 else high
+        p99s = sorted(r["p99_ms"] for t, r in soak.loads if low <= t < until and "p99_ms" in r)
         middle = f"{p99s[len(p99s) // 2]:.1f} / {p99s[-1]:.1f}" if p99s else "-"
         lines.append(f"| {low:.0f}-{high:.0f} s | {len(p99s)} | {middle} |")
     lines += ["", " · ".join(f"{key} {value}" for key, value in totals.items()), f"refused {refused}, failed {failed}"]
