@@ -89,7 +89,7 @@ fn sessions_joining_and_leaving_do_not_disturb_each_other() {
     }
     for (input, handle, events, _) in &running {
         let pcm = &inputs[*input];
-        let alone = generate(&model, pcm, None, RotationFormat::default()).unwrap();
+        let alone = generate(&model, pcm, None, RotationFormat::default(), None).unwrap();
         let poses = collect(events);
         assert_eq!(poses.len(), alone.poses.len());
         assert!(

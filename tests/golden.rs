@@ -172,7 +172,14 @@ fn decode_poses(model: &Model, decoded: &[f32], latents: usize) -> Vec<Vec<f32>>
 fn free_running(case: &Case) {
     let pcm = read_wav(Path::new(case.audio)).unwrap();
     let words = case.words.map(|w| read_transcript(Path::new(w)).unwrap());
-    let generation = generate(&model(), &pcm, words.as_deref(), RotationFormat::Rotvec).unwrap();
+    let generation = generate(
+        &model(),
+        &pcm,
+        words.as_deref(),
+        RotationFormat::Rotvec,
+        None,
+    )
+    .unwrap();
     let expected = golden(case, "poses");
     assert_eq!(
         generation.poses.len(),

@@ -216,7 +216,7 @@ async fn binary_poses_and_other_rotations_carry_the_same_values() {
 async fn a_hundred_concurrent_sessions_get_every_frame_in_order() {
     let server = server(&[]).await;
     let pcm = recell::audio::read_wav(Path::new("tests/data/speech/bobby.wav")).unwrap();
-    let expected: Vec<String> = generate(&model(), &pcm, None, RotationFormat::EulerZxyDeg)
+    let expected: Vec<String> = generate(&model(), &pcm, None, RotationFormat::EulerZxyDeg, None)
         .unwrap()
         .poses
         .iter()
@@ -778,7 +778,7 @@ async fn shutdown_finishes_open_sessions_and_refuses_new_ones() {
     let addr = server.addr;
     let url = server.url();
     let stopped = server.stop_in_background();
-    let expected: Vec<String> = generate(&model(), &pcm, None, RotationFormat::EulerZxyDeg)
+    let expected: Vec<String> = generate(&model(), &pcm, None, RotationFormat::EulerZxyDeg, None)
         .unwrap()
         .poses
         .iter()

@@ -49,7 +49,7 @@ fn at_rate(rate: u32) -> (Pcm, Vec<WordSpan>) {
 }
 
 fn offline(pcm: &Pcm, words: &[WordSpan]) -> Vec<Pose> {
-    generate(&model(), pcm, Some(words), RotationFormat::QuatXyzw)
+    generate(&model(), pcm, Some(words), RotationFormat::QuatXyzw, None)
         .unwrap()
         .poses
 }

@@ -154,6 +154,14 @@ pub enum Command {
         /// Rotation format of the JSON lines.
         #[arg(long, default_value = "euler_zxy_deg", value_parser = parse_rotation)]
         rotation: RotationFormat,
+        /// Retarget the poses onto this rig: a BVH file (its hierarchy and
+        /// rest pose; its motion is ignored) or a JSON skeleton file.
+        #[arg(long)]
+        target: Option<PathBuf>,
+        /// The joint map for --target: a JSON object of model joint name to
+        /// target joint name. Default: found from the joint names.
+        #[arg(long, requires = "target")]
+        map: Option<PathBuf>,
         /// Where to write the poses.
         #[arg(short, long)]
         output: PathBuf,
@@ -361,6 +369,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             bundle,
             format,
             rotation,
+            target,
+            map,
             output,
         } => {
             let format = format.unwrap_or(OutputFormat::for_path(&output));
@@ -368,6 +378,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 audio: &audio,
                 words: words.as_deref(),
                 bundle: bundle.as_deref(),
+                target: target.as_deref(),
+                map: map.as_deref(),
             };
             generate_poses(&input, format, rotation, &output)
         }

@@ -15,6 +15,7 @@ use crate::features::SpeechFeatures;
 use crate::model::{Model, default_bundle_dir};
 use crate::motion::kinematics::joint_positions;
 use crate::motion::pose::{frame_from_pose_features, pose_feature_count};
+use crate::motion::retarget::Retargeter;
 use crate::motion::{Motion, load_skeleton};
 use crate::stream::{self, Pose, RotationFormat};
 use crate::text::{Vocabulary, WordSpan, read_transcript};
@@ -23,6 +24,8 @@ pub(super) struct GenerateInput<'a> {
     pub(super) audio: &'a Path,
     pub(super) words: Option<&'a Path>,
     pub(super) bundle: Option<&'a Path>,
+    pub(super) target: Option<&'a Path>,
+    pub(super) map: Option<&'a Path>,
 }
 
 pub(super) fn generate_poses(
@@ -33,15 +36,23 @@ pub(super) fn generate_poses(
 ) -> anyhow::Result<()> {
     let model = Arc::new(Model::load(&bundle_or_default(input.bundle)?, &[1])?);
     let words = input.words.map(read_transcript).transpose()?;
+    let target = input
+        .target
+        .map(|path| Retargeter::load(&model.bundle.skeleton, path, input.map))
+        .transpose()?
+        .map(Arc::new);
+    let skeleton = target
+        .as_ref()
+        .map_or(&model.bundle.skeleton, |t| t.target())
+        .clone();
     let pcm = read_wav(input.audio)?;
-    let generation = stream::generate(&model, &pcm, words.as_deref(), rotation)
+    let generation = stream::generate(&model, &pcm, words.as_deref(), rotation, target)
         .with_context(|| format!("generating poses for {}", input.audio.display()))?;
     for warning in &generation.warnings {
         eprintln!("warning ({}): {}", warning.code.name(), warning.message);
     }
     match format {
         OutputFormat::Bvh => {
-            let skeleton = model.bundle.skeleton.clone();
             let frames = generation
                 .poses
                 .iter()

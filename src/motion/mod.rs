@@ -1,11 +1,12 @@
-//! Motion: the skeleton, BVH files, rotations and forward kinematics, and the
+//! Motion: the skeleton, BVH files, rotations and forward kinematics, the
 //! pose feature vector that the model learns (root position plus a continuous
-//! rotation vector per joint).
+//! rotation vector per joint), and retargeting those poses onto other rigs.
 
 pub mod bvh;
 pub mod codec;
 pub mod kinematics;
 pub mod pose;
+pub mod retarget;
 pub mod rotation;
 pub mod skeleton;
 

@@ -3,6 +3,7 @@
 //! from the JSON form of ../shared/reference/genea2022-skeleton.json, and is
 //! written back in that JSON form (dataset manifests, model bundles).
 
+use std::collections::HashMap;
 use std::ops::Range;
 use std::path::Path;
 
@@ -218,18 +219,19 @@ struct JointJson {
 
 impl SkeletonJson {
     fn into_skeleton(self) -> Result<Skeleton, String> {
+        let parents: HashMap<&str, Option<&str>> = self
+            .joints
+            .iter()
+            .map(|j| (j.name.as_str(), j.parent.as_deref()))
+            .collect();
         let mut joints: Vec<Joint> = Vec::with_capacity(self.joints.len());
-        for j in self.joints {
+        for j in &self.joints {
             let parent = match &j.parent {
                 None => None,
-                Some(name) => {
-                    Some(joints.iter().position(|p| &p.name == name).ok_or_else(|| {
-                        format!(
-                            "joint '{}': parent '{name}' is not listed before it",
-                            j.name
-                        )
-                    })?)
-                }
+                Some(name) => match joints.iter().position(|p| &p.name == name) {
+                    Some(index) => Some(index),
+                    None => return Err(misplaced_parent(&parents, &j.name, name)),
+                },
             };
             let channels = j
                 .channels
@@ -240,7 +242,7 @@ impl SkeletonJson {
                 })
                 .collect::<Result<_, _>>()?;
             joints.push(Joint {
-                name: j.name,
+                name: j.name.clone(),
                 parent,
                 offset: DVec3::from_array(j.offset),
                 channels,
@@ -249,6 +251,25 @@ impl SkeletonJson {
         }
         Skeleton::new(joints)
     }
+}
+
+/// Why joint `joint`'s parent `parent` is not among the joints before it:
+/// there is no such joint, the parents loop back, or it is listed later.
+fn misplaced_parent(parents: &HashMap<&str, Option<&str>>, joint: &str, parent: &str) -> String {
+    if !parents.contains_key(parent) {
+        return format!("joint '{joint}': parent '{parent}' is not a joint of the skeleton");
+    }
+    let mut chain = vec![joint];
+    let mut at = Some(parent);
+    while let Some(name) = at {
+        if chain.contains(&name) {
+            chain.push(name);
+            return format!("joints {} form a cycle", chain.join(" -> "));
+        }
+        chain.push(name);
+        at = parents.get(name).copied().flatten();
+    }
+    format!("joint '{joint}' is listed before its parent '{parent}' (parents come first)")
 }
 
 #[cfg(test)]
@@ -284,7 +305,31 @@ mod tests {
     fn json_errors_name_the_problem() {
         let err = Skeleton::from_json(r#"{"joints":[{"name":"a","parent":"b","offset":[0,0,0],"channels":[],"end_site":null}]}"#)
             .unwrap_err();
-        assert!(err.message.contains("parent 'b'"), "{err}");
+        assert!(err.message.contains("parent 'b' is not a joint"), "{err}");
+        let joint = |name: &str, parent: &str| {
+            format!(
+                r#"{{"name":"{name}","parent":"{parent}","offset":[0,0,0],"channels":[],"end_site":null}}"#
+            )
+        };
+        let cycle = format!(
+            r#"{{"joints":[{},{},{}]}}"#,
+            joint("a", "b"),
+            joint("b", "c"),
+            joint("c", "a")
+        );
+        let err = Skeleton::from_json(&cycle).unwrap_err();
+        assert_eq!(err.message, "joints a -> b -> c -> a form a cycle");
+        let root = r#"{"name":"r","parent":null,"offset":[0,0,0],"channels":[],"end_site":null}"#;
+        let late = format!(
+            r#"{{"joints":[{root},{},{}]}}"#,
+            joint("a", "b"),
+            joint("b", "r")
+        );
+        let err = Skeleton::from_json(&late).unwrap_err();
+        assert!(
+            err.message.contains("'a' is listed before its parent 'b'"),
+            "{err}"
+        );
         let err = Skeleton::from_json(r#"{"joints":[{"name":"a","parent":null,"offset":[0,0,0],"channels":["Wrotation"],"end_site":null}]}"#)
             .unwrap_err();
         assert!(err.message.contains("Wrotation"), "{err}");

@@ -18,6 +18,7 @@ pub use session::{
 
 use crate::audio::{AudioError, Pcm};
 use crate::model::{Model, ModelError};
+use crate::motion::retarget::Retargeter;
 use crate::text::WordSpan;
 
 #[derive(Debug, thiserror::Error)]
@@ -39,15 +40,17 @@ pub struct Generation {
 }
 
 /// The poses of a whole recording (mono samples) and, if there is a
-/// transcript, its words.
+/// transcript, its words, on the bundle's skeleton or retargeted onto `target`.
 pub fn generate(
     model: &Arc<Model>,
     pcm: &Pcm,
     words: Option<&[WordSpan]>,
     rotation: RotationFormat,
+    target: Option<Arc<Retargeter>>,
 ) -> Result<Generation, GenerateError> {
     let mut options = SessionOptions::new(pcm.sample_rate, words.is_some());
     options.rotation = rotation;
+    options.target = target;
     options.limits.max_pending_words = usize::MAX;
     let mut session = Session::new(model.clone(), options)?;
     if let Some(words) = words {

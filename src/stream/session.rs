@@ -26,6 +26,7 @@ use std::sync::Arc;
 use crate::audio::{MfccPlan, SpeechAudio};
 use crate::model::Model;
 use crate::model::decode::{OverlapAverage, SmoothingStream};
+use crate::motion::retarget::Retargeter;
 use crate::text::{PAD, SymbolTrack, WordSpan};
 
 use super::pose::{Pose, RotationFormat};
@@ -39,6 +40,8 @@ pub struct SessionOptions {
     /// be someone else talking; without one, all speech is the speaker's.
     pub transcript: bool,
     pub rotation: RotationFormat,
+    /// The client's own rig, if its poses are to be retargeted onto one.
+    pub target: Option<Arc<Retargeter>>,
     pub limits: SessionLimits,
 }
 
@@ -48,6 +51,7 @@ impl SessionOptions {
             sample_rate,
             transcript,
             rotation: RotationFormat::default(),
+            target: None,
             limits: SessionLimits::default(),
         }
     }
@@ -471,6 +475,13 @@ impl Session {
         let unit: Vec<f64> = unit.into_iter().map(f64::from).collect();
         let mut features = vec![0.0; bundle.codec.channels()];
         bundle.codec.decode(&unit, &mut features);
+        if let Some(target) = &self.options.target {
+            features = target
+                .apply(&features)
+                .into_iter()
+                .map(|v| v as f32)
+                .collect();
+        }
         let pose = Pose::from_features(self.emitted, bundle.fps, features, self.options.rotation);
         self.emitted += 1;
         self.poses.push_back(pose);
