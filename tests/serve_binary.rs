@@ -84,6 +84,33 @@ fn a_cpu_limit_outside_zero_to_one_is_refused() {
     }
 }
 
+#[test]
+fn serve_check_loads_the_target_rigs_and_refuses_bad_ones() {
+    let check = |args: &[&str]| {
+        let mut all = vec!["serve", "--check"];
+        all.extend(args);
+        let output = Command::new(BINARY).args(all).output().unwrap();
+        (
+            output.status.success(),
+            String::from_utf8(output.stderr).unwrap(),
+        )
+    };
+    let (ok, said) = check(&["--target", "unity=models/rigs/unity-apose.bvh"]);
+    assert!(ok, "{said}");
+    let (ok, said) = check(&["--target", "unity=models/rigs/no-such.bvh"]);
+    assert!(
+        !ok && said.contains("--target unity") && said.contains("no-such.bvh"),
+        "{said}"
+    );
+    let (ok, said) = check(&["--target", "models/rigs/unity-apose.bvh"]);
+    assert!(!ok && said.contains("is not NAME=RIG"), "{said}");
+    let (ok, said) = check(&["--max-target-joints", "0"]);
+    assert!(
+        !ok && said.contains("--max-target-joints must be at least 1"),
+        "{said}"
+    );
+}
+
 #[tokio::test]
 async fn json_logs_carry_a_span_per_session_and_sigterm_drains() {
     let mut server = ServerProcess::start(&["--log-format", "json"]);

@@ -28,6 +28,11 @@ pub(super) fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
         "model ready"
     );
     if check {
+        crate::server::targets::Targets::load(
+            &model.bundle.skeleton,
+            &config.targets,
+            config.limits.max_target_joints,
+        )?;
         println!(
             "configuration OK; model {name:?} from {} loads",
             bundle.display()

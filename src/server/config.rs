@@ -8,6 +8,8 @@ use std::time::Duration;
 
 use clap::{Args, ValueEnum};
 
+use super::targets::TargetFile;
+
 #[derive(Debug, Clone, Args)]
 pub struct ServerConfig {
     /// Address to listen on. Use 0.0.0.0:8080 to accept connections from
@@ -54,6 +56,17 @@ pub struct ServerConfig {
     /// Seconds that sessions get to finish after SIGTERM or SIGINT.
     #[arg(long, env = "RECELL_GRACE_SECONDS", default_value_t = 10.0, value_parser = positive_seconds)]
     pub grace_seconds: f64,
+    /// A rig that sessions may name as their `target`: NAME=RIG or
+    /// NAME=RIG,MAP (a BVH or JSON skeleton file, and a joint map JSON file;
+    /// without one the map is found from the joint names). Repeat the flag
+    /// for several rigs (RECELL_TARGETS: separated by `;`).
+    #[arg(
+        long = "target",
+        env = "RECELL_TARGETS",
+        value_delimiter = ';',
+        value_parser = TargetFile::parse
+    )]
+    pub targets: Vec<TargetFile>,
     #[command(flatten)]
     pub limits: Limits,
 }
@@ -127,6 +140,9 @@ pub struct Limits {
     /// Most words a session may hold ahead of the frames computed.
     #[arg(long, env = "RECELL_MAX_PENDING_WORDS", default_value_t = 10_000)]
     pub max_pending_words: usize,
+    /// Most joints of a skeleton that a client sends as its `target`.
+    #[arg(long, env = "RECELL_MAX_TARGET_JOINTS", default_value_t = 256)]
+    pub max_target_joints: usize,
 }
 
 impl Limits {
@@ -163,6 +179,10 @@ impl Limits {
                     "--outbound-queue must be at least {MIN_OUTBOUND_QUEUE} (the end of a stream \
                      releases several poses at once)"
                 ),
+            ),
+            (
+                self.max_target_joints == 0,
+                "--max-target-joints must be at least 1".to_string(),
             ),
             (
                 self.max_channels == 0,

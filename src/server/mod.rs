@@ -21,6 +21,7 @@ mod live;
 pub mod metrics;
 pub mod protocol;
 mod session;
+pub mod targets;
 
 use std::future::Future;
 use std::net::SocketAddr;
@@ -50,6 +51,7 @@ use crate::engine::{Engine, EngineOptions};
 use crate::model::Model;
 use crate::stream::RotationFormat;
 use capacity::LoadMeter;
+use targets::Targets;
 
 /// Where the server is in its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -66,6 +68,7 @@ pub struct AppState {
     config: ServerConfig,
     engine: Engine,
     model: ModelInfo,
+    targets: Targets,
     metrics: Arc<Metrics>,
     slots: Arc<Semaphore>,
     load: LoadMeter,
@@ -83,7 +86,7 @@ struct ModelInfo {
 }
 
 impl ModelInfo {
-    fn new(model: &Model) -> Self {
+    fn new(model: &Model, targets: &Targets) -> Self {
         let bundle = &model.bundle;
         let skeleton = bundle.skeleton.to_json();
         let description = json!({
@@ -96,6 +99,7 @@ impl ModelInfo {
             "vocabulary": bundle.vocabulary.symbols(),
             "rotation_formats": RotationFormat::ALL.map(RotationFormat::name),
             "skeleton": skeleton,
+            "targets": targets.describe(),
             "provenance": bundle.provenance,
             "metrics": bundle.metrics,
         })
@@ -116,6 +120,11 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.check().map_err(anyhow::Error::msg)?;
+    let targets = Targets::load(
+        &model.bundle.skeleton,
+        &config.targets,
+        config.limits.max_target_joints,
+    )?;
     let metrics = Arc::new(Metrics::new());
     let engine = Engine::with_options(
         model.clone(),
@@ -135,7 +144,8 @@ pub async fn run(
         slots: Arc::new(Semaphore::new(config.limits.max_sessions)),
         load: LoadMeter::new(config.limits.max_cpu_load, lone_session),
         phase: watch::Sender::new(Phase::Serving),
-        model: ModelInfo::new(&model),
+        model: ModelInfo::new(&model, &targets),
+        targets,
         instance: instance_id(),
         engine,
         metrics,

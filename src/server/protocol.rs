@@ -177,6 +177,10 @@ pub struct Start {
     pub pacing: Pacing,
     #[serde(default)]
     pub transcript: bool,
+    /// The rig to retarget onto: a server target's name, or a skeleton and
+    /// joint map (`targets` resolves it).
+    #[serde(default)]
+    pub target: Option<serde_json::Value>,
 }
 
 fn one_channel() -> u16 {
@@ -317,6 +321,7 @@ pub fn ready_json(
     fps: f64,
     latency_frames: usize,
     skeleton: &serde_json::Value,
+    target: Option<&str>,
 ) -> String {
     json!({
         "type": "ready",
@@ -328,6 +333,7 @@ pub fn ready_json(
         "pose_format": start.pose_format,
         "rotation": start.rotation,
         "pacing": start.pacing,
+        "target": target,
         "skeleton": skeleton,
     })
     .to_string()

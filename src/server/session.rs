@@ -20,6 +20,7 @@ use tracing::{Instrument, debug, info, info_span};
 use super::config::Limits;
 use super::live::Live;
 use super::protocol::{ClientMessage, ErrorCode, Fault, Start, end_json, ready_json};
+use super::targets::Target;
 use super::{AppState, Phase};
 use crate::engine::{Event, Sink, SinkClosed};
 use crate::stream::{SessionLimits, SessionOptions, Summary};
@@ -227,8 +228,8 @@ impl<'a> Connection<'a> {
     }
 
     async fn run(mut self, writer: &mut Writer, reader: &mut Reader) -> Outcome {
-        let start = match self.receive_start(reader).await {
-            Ok(start) => start,
+        let (start, target) = match self.receive_start(reader).await {
+            Ok(accepted) => accepted,
             Err(Stop::Fault(fault)) => return Outcome::Failed(fault),
             Err(Stop::Vanished) => return Outcome::Vanished,
         };
@@ -238,7 +239,11 @@ impl<'a> Connection<'a> {
             events: sender,
             overflowed: overflowed.clone(),
         };
-        let handle = match self.state.engine.open(self.session_options(&start), sink) {
+        let handle = match self
+            .state
+            .engine
+            .open(self.session_options(&start, target.as_ref()), sink)
+        {
             Ok(handle) => handle,
             Err(error) => {
                 return Outcome::Failed(Fault::new(ErrorCode::BadStart, error.to_string()));
@@ -254,12 +259,14 @@ impl<'a> Connection<'a> {
             "session started"
         );
         let model = &self.state.model;
+        let skeleton = target.as_ref().map(|t| t.retargeter.target().to_json());
         let ready = ready_json(
             &id,
             &start,
             model.fps,
             handle.latency_frames(),
-            &model.skeleton,
+            skeleton.as_ref().unwrap_or(&model.skeleton),
+            target.as_ref().map(|t| t.name.as_str()),
         );
         if let Err(stop) = write(writer, Message::Text(ready.into()), self.limits).await {
             return stop.into_outcome();
@@ -279,9 +286,10 @@ impl<'a> Connection<'a> {
         }
     }
 
-    fn session_options(&self, start: &Start) -> SessionOptions {
+    fn session_options(&self, start: &Start, target: Option<&Target>) -> SessionOptions {
         let mut options = SessionOptions::new(start.sample_rate, start.transcript);
         options.rotation = start.rotation;
+        options.target = target.map(|t| t.retargeter.clone());
         options.limits = SessionLimits {
             max_word_characters: self.limits.max_word_characters,
             max_pending_words: self.limits.max_pending_words,
@@ -289,8 +297,12 @@ impl<'a> Connection<'a> {
         options
     }
 
-    /// Waits for the `start` message and checks it against the limits.
-    async fn receive_start(&mut self, reader: &mut Reader) -> Result<Start, Stop> {
+    /// Waits for the `start` message and checks it against the limits; its
+    /// target, if it names one, comes back resolved.
+    async fn receive_start(
+        &mut self,
+        reader: &mut Reader,
+    ) -> Result<(Start, Option<Target>), Stop> {
         loop {
             let message = tokio::select! {
                 message = reader.next() => message,
@@ -320,7 +332,7 @@ impl<'a> Connection<'a> {
         }
     }
 
-    fn check_start(&self, start: Start) -> Result<Start, Fault> {
+    fn check_start(&self, start: Start) -> Result<(Start, Option<Target>), Fault> {
         let limits = self.limits;
         let rates = limits.min_sample_rate..=limits.max_sample_rate;
         if !rates.contains(&start.sample_rate) {
@@ -341,7 +353,11 @@ impl<'a> Connection<'a> {
                 ),
             ));
         }
-        Ok(start)
+        let target = (start.target.as_ref())
+            .map(|spec| self.state.targets.resolve(spec))
+            .transpose()
+            .map_err(|message| Fault::new(ErrorCode::BadStart, message))?;
+        Ok((start, target))
     }
 
     /// Unwraps what the reader gave: `None` for control frames the loop can

@@ -37,7 +37,10 @@ def test_schemas_are_valid_schemas():
         jsonschema.Draft202012Validator.check_schema(json.loads(path.read_text()))
 
 
-@pytest.mark.parametrize("example", ["start.json", "start-all-options.json", "words.json", "end.json"])
+@pytest.mark.parametrize(
+    "example",
+    ["start.json", "start-all-options.json", "start-target.json", "start-target-inline.json", "words.json", "end.json"],
+)
 def test_client_examples_match_their_schema(example):
     message = json.loads((PROTO / "examples" / example).read_text())
     schema(f"client-{message['type']}").validate(message)
