@@ -10,12 +10,14 @@
 //!
 //! Real-time sessions per core = (1 / fps) / (tick time / B): how many
 //! sessions one core keeps up with while each needs a frame every 1/30 s.
+//! With `--target`, also what retargeting one frame onto each rig costs.
 
 use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use crate::audio::Pcm;
 use crate::model::{Model, ModelError};
+use crate::motion::retarget::Retargeter;
 use crate::stream::{Batcher, Session, SessionOptions};
 
 /// Timings of one batch size.
@@ -99,6 +101,19 @@ pub fn graphs(model: &Model, batch: usize, budget: Duration) -> Result<BatchTimi
         inference.decode(&latents, batch, &mut out)
     })?;
     Ok(BatchTiming::from_samples(batch, samples))
+}
+
+/// Retargeting of one frame, timed frame by frame over `poses` (pose
+/// features on the retargeter's source skeleton), looped for `budget`.
+pub fn retarget(retargeter: &Retargeter, poses: &[Vec<f32>], budget: Duration) -> BatchTiming {
+    let mut frames = poses.iter().cycle();
+    let samples = time_ticks(budget, || {
+        let frame = frames.next().expect("poses to retarget");
+        std::hint::black_box(retargeter.apply(std::hint::black_box(frame)));
+        Ok(())
+    })
+    .expect("retargeting cannot fail");
+    BatchTiming::from_samples(1, samples)
 }
 
 /// Ticks of `batch` real sessions fed one frame of `speech` each per tick,

@@ -266,6 +266,10 @@ pub enum Command {
         /// Seconds of measurement per batch size and kind.
         #[arg(long, default_value_t = 3.0)]
         seconds: f64,
+        /// Also time retargeting the speech's poses onto this rig (a BVH or
+        /// JSON skeleton file); repeatable.
+        #[arg(long)]
+        target: Vec<PathBuf>,
     },
     /// Compute world joint positions of every frame of a BVH file (forward
     /// kinematics) and write them as a float32 .npy of shape (frames, 3 x joints):
@@ -362,7 +366,8 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             speech,
             batches,
             seconds,
-        } => bench(bundle.as_deref(), &speech, &batches, seconds),
+            target,
+        } => bench(bundle.as_deref(), &speech, &batches, seconds, &target),
         Command::Generate {
             audio,
             words,

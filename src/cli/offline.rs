@@ -79,6 +79,7 @@ pub(super) fn bench(
     speech: &Path,
     batches: &[usize],
     seconds: f64,
+    targets: &[PathBuf],
 ) -> anyhow::Result<()> {
     anyhow::ensure!(
         seconds.is_finite() && seconds > 0.0,
@@ -102,7 +103,31 @@ pub(super) fn bench(
         );
         rows.push((graphs, pipeline));
     }
-    print_stdout(&crate::bench::table(model.bundle.fps, &rows))
+    let mut report = crate::bench::table(model.bundle.fps, &rows);
+    if !targets.is_empty() {
+        let poses: Vec<Vec<f32>> =
+            stream::generate(&model, &speech, None, RotationFormat::Rotvec, None)?
+                .poses
+                .into_iter()
+                .map(|p| p.features)
+                .collect();
+        report.push('\n');
+        for path in targets {
+            let retargeter = Retargeter::load(&model.bundle.skeleton, path, None)?;
+            let timing = crate::bench::retarget(&retargeter, &poses, budget);
+            report.push_str(&format!(
+                "retargeting onto {} ({} joints): {:.1} µs per frame (p50 {:.1}, p99 {:.1}), {:.2} % of a frame's 1/{} s\n",
+                path.display(),
+                retargeter.target().joints().len(),
+                timing.mean.as_secs_f64() * 1e6,
+                timing.p50.as_secs_f64() * 1e6,
+                timing.p99.as_secs_f64() * 1e6,
+                100.0 * timing.mean.as_secs_f64() * model.bundle.fps,
+                model.bundle.fps
+            ));
+        }
+    }
+    print_stdout(&report)
 }
 
 /// The bundle folder named on the command line, or the default model's.
