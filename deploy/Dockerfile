@@ -19,6 +19,7 @@ FROM debian:bookworm-slim
 # The binary finds models/default and web/ beside itself.
 COPY --from=build /src/target/release/recell /opt/recell/recell
 COPY --from=build /src/models/default /opt/recell/models/default
+COPY --from=build /src/models/rigs /opt/recell/models/rigs
 COPY --from=build /src/web /opt/recell/web
 RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin recell
 USER 10001

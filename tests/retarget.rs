@@ -149,6 +149,16 @@ fn check_rig(target: &str) {
         worst.0
     );
 
+    // Both stand on the ground: the lowest joint is as near the floor.
+    let lowest = |at: &[DVec3]| at.iter().map(|p| p.y).fold(f64::INFINITY, f64::min);
+    for (source_at, target_at) in &frames {
+        let (source_low, target_low) = (lowest(source_at), lowest(target_at));
+        assert!(
+            (target_low - source_low).abs() < 5.0,
+            "{target}: feet at {target_low} cm, the model's at {source_low}"
+        );
+    }
+
     // Hands on their own side: along the line from the right hip to the left
     // hip, the left wrist lies to the left of the right wrist in every frame,
     // on both figures.

@@ -28,11 +28,7 @@ pub(super) fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
         "model ready"
     );
     if check {
-        crate::server::targets::Targets::load(
-            &model.bundle.skeleton,
-            &config.targets,
-            config.limits.max_target_joints,
-        )?;
+        crate::server::targets::Targets::configured(&model.bundle.skeleton, &config)?;
         println!(
             "configuration OK; model {name:?} from {} loads",
             bundle.display()

@@ -59,7 +59,8 @@ pub struct ServerConfig {
     /// A rig that sessions may name as their `target`: NAME=RIG or
     /// NAME=RIG,MAP (a BVH or JSON skeleton file, and a joint map JSON file;
     /// without one the map is found from the joint names). Repeat the flag
-    /// for several rigs (RECELL_TARGETS: separated by `;`).
+    /// for several rigs (RECELL_TARGETS: separated by `;`). Without it, the
+    /// rigs shipped in models/rigs are offered (mixamo-tpose, unity-apose).
     #[arg(
         long = "target",
         env = "RECELL_TARGETS",

@@ -120,11 +120,7 @@ pub async fn run(
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.check().map_err(anyhow::Error::msg)?;
-    let targets = Targets::load(
-        &model.bundle.skeleton,
-        &config.targets,
-        config.limits.max_target_joints,
-    )?;
+    let targets = Targets::configured(&model.bundle.skeleton, &config)?;
     let metrics = Arc::new(Metrics::new());
     let engine = Engine::with_options(
         model.clone(),

@@ -12,6 +12,7 @@ use anyhow::Context;
 use serde::Deserialize;
 use serde_json::{Value, json};
 
+use super::ServerConfig;
 use crate::motion::Skeleton;
 use crate::motion::retarget::{JointMap, Retargeter};
 
@@ -24,6 +25,34 @@ pub struct TargetFile {
 }
 
 impl TargetFile {
+    /// The rigs shipped in models/rigs (beside the binary, else in the source
+    /// tree), each named by its file name without `.bvh`.
+    pub fn shipped() -> Vec<TargetFile> {
+        let Some(dir) = crate::install::candidates("models/rigs")
+            .into_iter()
+            .find(|dir| dir.is_dir())
+        else {
+            return Vec::new();
+        };
+        let mut rigs: Vec<TargetFile> = std::fs::read_dir(&dir)
+            .into_iter()
+            .flatten()
+            .flatten()
+            .map(|entry| entry.path())
+            .filter(|path| path.extension().is_some_and(|e| e == "bvh"))
+            .filter_map(|rig| {
+                let name = rig.file_stem()?.to_str()?.to_string();
+                Some(TargetFile {
+                    name,
+                    rig,
+                    map: None,
+                })
+            })
+            .collect();
+        rigs.sort_by(|a, b| a.name.cmp(&b.name));
+        rigs
+    }
+
     /// Parses `NAME=RIG` or `NAME=RIG,MAP`; names are letters, digits, `-`
     /// and `_`.
     pub fn parse(text: &str) -> Result<Self, String> {
@@ -78,6 +107,16 @@ struct InlineTarget {
 }
 
 impl Targets {
+    /// The targets of a server configuration: its `--target` rigs, or
+    /// without any, the shipped ones.
+    pub fn configured(source: &Skeleton, config: &ServerConfig) -> anyhow::Result<Self> {
+        let files = match config.targets.is_empty() {
+            true => TargetFile::shipped(),
+            false => config.targets.clone(),
+        };
+        Self::load(source, &files, config.limits.max_target_joints)
+    }
+
     /// Loads every `--target` file onto the model's `source` skeleton.
     pub fn load(
         source: &Skeleton,

@@ -175,6 +175,17 @@ function motion(text) {
   return lines.slice(first).map((line) => line.trim().split(/\s+/).map(Number));
 }
 
+/** Two BVH files have the same frames, value by value, to 1e-3. */
+function assertSameMotion(path, expectedPath) {
+  const [got, want] = [motion(readFileSync(path, 'utf8')), motion(readFileSync(expectedPath, 'utf8'))];
+  assert.equal(got.length, want.length, `${path} has as many frames as ${expectedPath}`);
+  got.forEach((line, i) => {
+    assert.equal(line.length, want[i].length);
+    const worst = Math.max(...line.map((v, k) => Math.abs(v - want[i][k])));
+    assert.ok(worst < 1e-3, `BVH frame ${i}: differs by ${worst}`);
+  });
+}
+
 test('the microphone streams and the figure gestures, with no error on the page', LIMIT, async () => {
   const { page, problems } = await openDemo(shared.url);
   await page.click('#start');
@@ -237,14 +248,36 @@ test('a WAV from the file input gets exactly the frames of `recell generate`, an
     await download.saveAs(bvh);
     const offlineBvh = join(scratch, 'mary.bvh');
     execFileSync(recell, ['generate', mary, '--words', maryWords, '-o', offlineBvh], { cwd: root });
-    const [got, want] = [motion(readFileSync(bvh, 'utf8')), motion(readFileSync(offlineBvh, 'utf8'))];
-    assert.equal(got.length, want.length, 'the download has as many frames as `recell generate`');
-    got.forEach((line, i) => {
-      assert.equal(line.length, want[i].length);
-      const worst = Math.max(...line.map((v, k) => Math.abs(v - want[i][k])));
-      assert.ok(worst < 1e-3, `BVH frame ${i}: differs by ${worst}`);
-    });
+    assertSameMotion(bvh, offlineBvh);
     execFileSync(recell, ['bvh-info', bvh], { cwd: root }); // and recell reads it back
+    assert.deepEqual(problems, []);
+    await page.close();
+  } finally {
+    rmSync(scratch, { recursive: true, force: true });
+  }
+});
+
+test('a character on another rig streams the poses retargeted, and downloads as `recell generate --target` writes', LIMIT, async () => {
+  const scratch = mkdtempSync(join(tmpdir(), 'recell-browser-'));
+  try {
+    const { page, problems } = await openDemo(shared.url);
+    await page.selectOption('#character', 'unity-apose');
+    await page.check('input[value="file"]');
+    await page.setInputFiles('#audio-file', mary);
+    await page.click('#start');
+    await waitForState(page, ['done']);
+    const ready = await page.evaluate(() => window.recellDemo.ready);
+    assert.equal(ready.target, 'unity-apose');
+    assert.ok(ready.skeleton.joints.some((joint) => joint.name === 'LeftUpperArm'), 'the Unity-named rig');
+    const box = await page.evaluate(() => window.recellDemo.figureBox());
+    assert.ok(box.width > 50 && box.height > 100, `the character is on screen: ${JSON.stringify(box)}`);
+    await page.screenshot({ path: join(artifacts, 'character-unity-apose.png') });
+    const [download] = await Promise.all([page.waitForEvent('download'), page.click('#download')]);
+    const bvh = join(scratch, 'download.bvh');
+    await download.saveAs(bvh);
+    const offlineBvh = join(scratch, 'mary-unity.bvh');
+    execFileSync(recell, ['generate', mary, '--target', resolve(root, 'models/rigs/unity-apose.bvh'), '-o', offlineBvh], { cwd: root });
+    assertSameMotion(bvh, offlineBvh);
     assert.deepEqual(problems, []);
     await page.close();
   } finally {

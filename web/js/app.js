@@ -21,7 +21,8 @@ const SAMPLE = {
 // recording played back this much later meets its poses.
 const SYNC_MARGIN_SECONDS = 0.2;
 const STATS_SECONDS = 5;
-const WRISTS = ['b_l_wrist', 'b_r_wrist'];
+// The wrists of the GENEA skeleton, or of a retargeted rig (LeftHand, mixamorig:LeftHand).
+const WRIST_NAMES = [/^b_l_wrist$|LeftHand$/, /^b_r_wrist$|RightHand$/];
 
 const $ = (id) => document.getElementById(id);
 const ui = {
@@ -32,6 +33,7 @@ const ui = {
   audioFile: $('audio-file'),
   wordsFile: $('words-file'),
   fileFields: $('file-fields'),
+  character: $('character'),
   server: $('server'),
   token: $('token'),
   state: $('state'),
@@ -76,6 +78,7 @@ demo.receivedPoses = () => demo.poses.map(({ frame, time, root, rotations }) => 
 
 let figure = null;
 let measuring = null; // a second rig for the hand speed of every received frame
+let wrists = []; // the wrists' joint names on the skeleton shown
 let run = null; // the stream in progress, or the last one (its poses stay on show)
 let dropped = null; // files dropped on the page: {audio, words}
 
@@ -100,7 +103,18 @@ function setState(state, text = state) {
 function useSkeleton(skeleton) {
   figure = new Figure(skeleton);
   measuring = new Rig(skeleton);
+  wrists = WRIST_NAMES.map((pattern) => skeleton.joints.find((joint) => pattern.test(joint.name))?.name);
   stage.show(figure);
+}
+
+/** The characters: the model's own figure, then each rig the server offers (GET /v1/model `targets`). */
+function listCharacters(targets) {
+  for (const target of targets) {
+    const option = document.createElement('option');
+    option.value = target.name;
+    option.textContent = `${target.name} (retargeted, ${target.joints} joints)`;
+    ui.character.append(option);
+  }
 }
 
 async function loadModel() {
@@ -114,6 +128,7 @@ async function loadModel() {
     return;
   }
   useSkeleton(demo.model.skeleton);
+  listCharacters(demo.model.targets ?? []);
   ui.latency.textContent = `${demo.model.latency_frames} frames (${(demo.model.latency_frames / demo.model.fps).toFixed(2)} s)`;
   setState('idle', `ready: model “${demo.model.name}”`);
 }
@@ -196,13 +211,13 @@ function receive(pose) {
   const stored = measuring.store(pose);
   run.stored[pose.frame] = stored;
   measuring.pose(stored);
-  const wrists = WRISTS.map((name) => measuring.position(name).toArray());
+  const at = wrists.map((name) => measuring.position(name).toArray());
   const previous = demo.wrists[demo.wrists.length - 1];
-  demo.wrists.push(wrists.flat());
+  demo.wrists.push(at.flat());
   if (previous) {
     let speed = 0;
     for (let w = 0; w < 2; w++) {
-      speed += Math.hypot(...wrists[w].map((v, k) => v - previous[3 * w + k])) * run.fps;
+      speed += Math.hypot(...at[w].map((v, k) => v - previous[3 * w + k])) * run.fps;
     }
     chart.addSpeed(pose.frame, speed);
   }
@@ -328,7 +343,13 @@ async function start() {
     type: 'open',
     base,
     token: ui.token.value.trim(),
-    start: { sample_rate: source.rate, encoding: source.encoding, channels: source.channels, transcript: source.words.length > 0 },
+    start: {
+      sample_rate: source.rate,
+      encoding: source.encoding,
+      channels: source.channels,
+      transcript: source.words.length > 0,
+      ...(ui.character.value ? { target: ui.character.value } : {}),
+    },
     words: source.words,
   });
 }

@@ -1,7 +1,12 @@
-// What was just generated, as a BVH file on the stream's skeleton: the
-// hierarchy from `ready.skeleton`, one motion line per received frame (the
-// root's position, every other joint's offset as its position channels, the
-// Euler angles in channel order), as `recell generate` writes it.
+// What was just generated, as a BVH file on the stream's skeleton (the GENEA
+// one or a retargeted rig): the hierarchy from `ready.skeleton`, one motion
+// line per received frame (the root's position, every other joint's offset as
+// its position channels, the Euler angles in each joint's channel order), as
+// `recell generate` writes it.
+
+import { Euler, Quaternion } from 'three';
+
+const DEG = Math.PI / 180;
 
 function hierarchy(joints) {
   const children = new Map(joints.map((joint) => [joint.name, []]));
@@ -26,16 +31,37 @@ function number(value) {
   return Number(value.toFixed(6)).toString();
 }
 
+/**
+ * The Euler order of a joint's rotation channels, e.g. 'ZXY'; axes without a
+ * channel follow in X, Y, Z order (as recell reads a skeleton).
+ */
+function rotationOrder(channels) {
+  const axes = channels.filter((c) => c.endsWith('rotation')).map((c) => c[0]);
+  return [...axes, ...['X', 'Y', 'Z'].filter((axis) => !axes.includes(axis))].join('');
+}
+
+/**
+ * Joint j's angles (degrees) by axis in its own Euler order, from the
+ * received z, x, y degrees (intrinsic ZXY); GENEA's joints are ZXY already.
+ */
+function anglesByAxis(rotations, j, order) {
+  const [z, x, y] = rotations.slice(3 * j, 3 * j + 3);
+  if (order === 'ZXY') return { X: x, Y: y, Z: z };
+  const quaternion = new Quaternion().setFromEuler(new Euler(x * DEG, y * DEG, z * DEG, 'ZXY'));
+  const euler = new Euler().setFromQuaternion(quaternion, order);
+  return { X: euler.x / DEG, Y: euler.y / DEG, Z: euler.z / DEG };
+}
+
 function motionLine(joints, pose) {
   const values = [];
   joints.forEach((joint, j) => {
-    let rotation = 0;
+    const angles = anglesByAxis(pose.rotations, j, rotationOrder(joint.channels));
     for (const channel of joint.channels) {
       if (channel.endsWith('position')) {
         const axis = 'XYZ'.indexOf(channel[0]);
         values.push(j === 0 ? pose.root[axis] : joint.offset[axis]);
       } else {
-        values.push(pose.rotations[3 * j + rotation++]);
+        values.push(angles[channel[0]]);
       }
     }
   });

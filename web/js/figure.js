@@ -1,43 +1,45 @@
 // The figure: a joint hierarchy built from `ready.skeleton` (names, parents,
-// offsets in centimetres, BVH channels whose rotation order gives each joint's
-// Euler order), posed from the stream's frames, drawn with three.js as a lit
-// body (capsules for bones, spheres at the joints, a head, a floor). Poses are
-// kept as quaternions so that rendering at 60 fps can interpolate between the
-// 30 fps frames.
+// offsets in centimetres), the GENEA skeleton or a retargeted rig (Mixamo,
+// Unity humanoid names), posed from the stream's frames (`euler_zxy_deg`:
+// intrinsic Z, X, Y degrees whatever the joint's BVH channel order), drawn with
+// three.js as a lit body (capsules for bones, spheres at the joints, a head, a
+// floor). Poses are kept as quaternions so that rendering at 60 fps can
+// interpolate between the 30 fps frames.
 
 import * as THREE from 'three';
 
 const DEG = Math.PI / 180;
 
-// Parts of the GENEA skeleton that are inside the head or are helpers: not drawn.
-const HIDDEN = /tongue|teeth|jaw|eye|_null$|^p_navel$|^p_l_delt$/;
+// Parts inside the head or helpers (GENEA's and the usual rigs'): not drawn.
+const HIDDEN = /tongue|teeth|jaw|eye|_null$|^p_navel$|^p_l_delt$|headtop/i;
 
-// Bone radius (cm) by the name of the joint the bone leads to.
+// Bone radius (cm) by the name of the joint the bone leads to, first match
+// first: GENEA names (b_l_forearm), Mixamo's (mixamorig:LeftForeArm) and
+// Unity's (LeftLowerArm).
 const RADII = [
-  [/^b_spine/, 9],
-  [/^b_neck0$/, 6],
-  [/^b_head$/, 5],
-  [/_shoulder$/, 5],
-  [/_scap$|_arm$|_arm_twist$/, 4.6],
-  [/_forearm$/, 4.4],
+  [/spine|chest/i, 9],
+  [/neck/i, 6],
+  [/head$/i, 5],
+  [/shoulder$/i, 5],
+  [/forearm$|lowerarm$/i, 4.4],
+  [/_scap$|arm$|_arm_twist$/i, 4.6],
   [/_wrist_twist$/, 3.4],
-  [/_wrist$/, 2.8],
-  [/(index|middle|ring|pinky)1$/, 1.3],
-  [/thumb/, 1.1],
-  [/(index|middle|ring|pinky)[23]$/, 0.9],
-  [/_upleg$/, 7.5],
-  [/_leg$/, 7],
-  [/_foot_twist$|_foot$/, 5],
+  [/_wrist$|hand$/i, 2.8],
+  [/(index|middle|ring|pinky|little)(1|proximal)$/i, 1.3],
+  [/thumb/i, 1.1],
+  [/(index|middle|ring|pinky|little)([23]|intermediate|distal)$/i, 0.9],
+  [/upleg$|upperleg$/i, 7.5],
+  [/leg$/i, 7],
+  [/_foot_twist$|foot$|toes$|toebase$/i, 5],
 ];
+
+// End sites drawn as a bone: toes and finger tips.
+const TIPS = /foot|toe|(index|middle|ring|pinky|little|thumb)(3|distal)$/i;
 
 function radiusFor(name) {
   return RADII.find(([pattern]) => pattern.test(name))?.[1] ?? 1;
 }
 
-/** The Euler order of a joint from its BVH channels, e.g. ['Zrotation','Xrotation','Yrotation'] → 'ZXY'. */
-function eulerOrder(channels) {
-  return channels.filter((c) => c.endsWith('rotation')).map((c) => c[0]).join('');
-}
 
 /** A pose as the figure stores it: the root position and one quaternion per joint. */
 export class StoredPose {
@@ -52,7 +54,6 @@ export class StoredPose {
 export class Rig {
   constructor(skeleton) {
     this.joints = skeleton.joints;
-    this.orders = this.joints.map((joint) => eulerOrder(joint.channels));
     this.nodes = [];
     this.byName = new Map();
     this.root = new THREE.Group();
@@ -71,13 +72,12 @@ export class Rig {
     this._other = new THREE.Quaternion();
   }
 
-  /** A received frame (Euler degrees in channel order) as a StoredPose. */
+  /** A received frame (`euler_zxy_deg`: z, x, y degrees per joint) as a StoredPose. */
   store(pose) {
     const quaternions = new Float32Array(this.joints.length * 4);
-    this.orders.forEach((order, j) => {
-      const angles = { X: 0, Y: 0, Z: 0 };
-      for (let k = 0; k < 3; k++) angles[order[k]] = pose.rotations[3 * j + k] * DEG;
-      this._euler.set(angles.X, angles.Y, angles.Z, order);
+    const r = pose.rotations;
+    this.joints.forEach((_, j) => {
+      this._euler.set(r[3 * j + 1] * DEG, r[3 * j + 2] * DEG, r[3 * j] * DEG, 'ZXY');
       this._quaternion.setFromEuler(this._euler).toArray(quaternions, 4 * j);
     });
     return new StoredPose(pose.frame, Float32Array.from(pose.root), quaternions);
@@ -111,19 +111,20 @@ export class Figure extends Rig {
     super(skeleton);
     const skin = new THREE.MeshStandardMaterial({ color: 0xc9a27e, roughness: 0.6 });
     const jointMaterial = new THREE.MeshStandardMaterial({ color: 0xb48c6c, roughness: 0.6 });
+    const worldRoot = /world|^root$/i.test(this.joints[0].name);
     this.joints.forEach((joint, index) => {
       if (HIDDEN.test(joint.name) || joint.parent === null) return;
       const parentIndex = this.byName.get(joint.parent);
-      if (parentIndex === 0) return; // the world root is not a body part
+      if (parentIndex === 0 && worldRoot) return; // GENEA's body_world is not a body part
       const radius = radiusFor(joint.name);
       this.#bone(this.nodes[parentIndex], new THREE.Vector3(...joint.offset), radius, skin);
       this.#ball(this.nodes[index], radius, jointMaterial);
-      if (joint.end_site && /foot|index3|middle3|ring3|pinky3|thumb3/.test(joint.name)) {
+      if (joint.end_site && TIPS.test(joint.name)) {
         this.#bone(this.nodes[index], new THREE.Vector3(...joint.end_site), radius * 0.8, skin);
       }
     });
-    const head = this.byName.get('b_head');
-    if (head !== undefined) {
+    const head = this.joints.findIndex((joint) => /head$/i.test(joint.name));
+    if (head >= 0) {
       const skull = new THREE.Mesh(new THREE.SphereGeometry(10, 24, 16), skin);
       skull.scale.set(0.85, 1.05, 0.95);
       skull.position.set(0, 10, 2.5);

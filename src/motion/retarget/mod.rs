@@ -74,7 +74,8 @@ struct Aim {
 struct HipsPlacement {
     source: usize,
     target: usize,
-    /// The floor point under the hips at rest, in each skeleton's world.
+    /// The floor point under the hips at rest, in each skeleton's world (the
+    /// target's on its ground plane).
     source_floor: DVec3,
     target_floor: DVec3,
     /// Target hip height over source hip height.
@@ -385,8 +386,10 @@ fn nearest_axis(v: DVec3) -> DVec3 {
 }
 
 impl HipsPlacement {
-    /// `up` is the source's up axis; the floor is the lowest joint or end
-    /// site at rest, along it.
+    /// `up` is the source's up axis. The source's floor is its lowest joint
+    /// or end site at rest, along it; the target's is its ground plane (zero
+    /// along up); the heights that scale the motion are both the hips' over
+    /// the lowest joint at rest.
     fn new(
         source: &Skeleton,
         target: &Skeleton,
@@ -395,7 +398,12 @@ impl HipsPlacement {
         to_target: DMat3,
     ) -> Self {
         let (source_floor, source_height) = floor_under(source, source_hips, up);
-        let (target_floor, target_height) = floor_under(target, target_hips, to_target * up);
+        let target_up = to_target * up;
+        let (target_under_hips, target_height) = floor_under(target, target_hips, target_up);
+        // The target stands on its world's ground plane whatever its rest
+        // height: Mixamo rigs rest with the hips at the origin and expect the
+        // motion to lift them to standing height, as the source's does.
+        let target_floor = target_under_hips - target_under_hips.dot(target_up) * target_up;
         let scale = if source_height > 1e-6 && target_height > 1e-6 {
             target_height / source_height
         } else {
