@@ -20,7 +20,7 @@ use client::{
 use recell::client::load::LoadPlan;
 use recell::model::Model;
 use recell::server::ServerConfig;
-use recell::server::protocol::ErrorCode;
+use recell::server::protocol::{ErrorCode, PoseFormat};
 use recell::stream::{RotationFormat, generate};
 use recell::text::read_transcript;
 
@@ -809,45 +809,59 @@ async fn shutdown_finishes_open_sessions_and_refuses_new_ones() {
 async fn the_load_generator_accounts_for_every_frame_of_every_session() {
     let server = server(&[]).await;
     let pcm = recell::audio::read_wav(Path::new("tests/data/speech/bobby.wav")).unwrap();
-    let plan = LoadPlan {
-        url: server.url(),
-        api_key: None,
-        sessions: 4,
-        duration: Duration::from_secs(2),
-        samples: Arc::new(
-            pcm.samples
-                .iter()
-                .map(|s| (s * 32767.0).round() as i16)
-                .collect(),
-        ),
-        sample_rate: pcm.sample_rate,
-        words: None,
-        chunk: Duration::from_millis(20),
-    };
-    let progress = Arc::new(recell::client::load::Progress::default());
-    let report = recell::client::load::run(&plan, progress.clone()).await;
-    let counted =
-        |counter: &std::sync::atomic::AtomicU64| counter.load(std::sync::atomic::Ordering::Relaxed);
-    assert_eq!(counted(&progress.frames), report.frames_received);
-    assert_eq!(counted(&progress.live_frames), report.live_frames);
-    assert_eq!(counted(&progress.late_frames), report.late_frames);
-    assert!(report.errors.is_empty(), "{:?}", report.errors);
-    assert_eq!(report.completed, 4);
-    // 2 s at 30 fps, each frame once; all but the tail timed.
-    assert_eq!(report.frames_expected, 4 * 60);
-    assert_eq!(report.frames_received, 4 * 60);
-    assert_eq!(
-        (
-            report.frames_missing,
-            report.frames_duplicated,
-            report.frames_out_of_order
-        ),
-        (0, 0, 0)
-    );
-    assert_eq!(report.live_frames + report.tail_frames, 4 * 60);
-    assert_eq!(report.tail_frames, 4 * 34);
-    assert!(report.p50_ms <= report.p99_ms && report.p99_ms <= report.max_ms);
-    assert_eq!(server.metric("recell_frames_emitted_total").await, 240.0);
+    // JSON poses on the model's skeleton, then binary poses retargeted onto a
+    // shipped rig (which this server offers by default).
+    for (pose_format, target) in [
+        (PoseFormat::Json, None),
+        (PoseFormat::Binary, Some("unity-apose".to_string())),
+    ] {
+        let plan = LoadPlan {
+            url: server.url(),
+            api_key: None,
+            sessions: 4,
+            duration: Duration::from_secs(2),
+            samples: Arc::new(
+                pcm.samples
+                    .iter()
+                    .map(|s| (s * 32767.0).round() as i16)
+                    .collect(),
+            ),
+            sample_rate: pcm.sample_rate,
+            words: None,
+            chunk: Duration::from_millis(20),
+            pose_format,
+            target,
+        };
+        let progress = Arc::new(recell::client::load::Progress::default());
+        let report = recell::client::load::run(&plan, progress.clone()).await;
+        let counted = |counter: &std::sync::atomic::AtomicU64| {
+            counter.load(std::sync::atomic::Ordering::Relaxed)
+        };
+        assert_eq!(counted(&progress.frames), report.frames_received);
+        assert_eq!(counted(&progress.live_frames), report.live_frames);
+        assert_eq!(counted(&progress.late_frames), report.late_frames);
+        assert!(
+            report.errors.is_empty(),
+            "{pose_format:?}: {:?}",
+            report.errors
+        );
+        assert_eq!(report.completed, 4);
+        // 2 s at 30 fps, each frame once; all but the tail timed.
+        assert_eq!(report.frames_expected, 4 * 60);
+        assert_eq!(report.frames_received, 4 * 60, "{pose_format:?}");
+        assert_eq!(
+            (
+                report.frames_missing,
+                report.frames_duplicated,
+                report.frames_out_of_order
+            ),
+            (0, 0, 0)
+        );
+        assert_eq!(report.live_frames + report.tail_frames, 4 * 60);
+        assert_eq!(report.tail_frames, 4 * 34);
+        assert!(report.p50_ms <= report.p99_ms && report.p99_ms <= report.max_ms);
+    }
+    assert_eq!(server.metric("recell_frames_emitted_total").await, 480.0);
     server.stop().await;
 }
 

@@ -239,6 +239,8 @@ pub(super) fn load_plan(
         sample_rate: pcm.sample_rate,
         words: words.map(read_transcript).transpose()?.map(Arc::new),
         chunk: std::time::Duration::from_millis(20),
+        pose_format: crate::server::protocol::PoseFormat::Json,
+        target: None,
     })
 }
 

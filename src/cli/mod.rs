@@ -249,6 +249,12 @@ pub enum Command {
         /// API key, sent as `Authorization: Bearer KEY`.
         #[arg(long, env = "RECELL_API_KEY", hide_env_values = true)]
         api_key: Option<String>,
+        /// How the server sends poses: json or binary.
+        #[arg(long, value_enum, default_value = "json")]
+        pose_format: crate::server::protocol::PoseFormat,
+        /// Have every session's poses retargeted onto this server target.
+        #[arg(long)]
+        target: Option<String>,
     },
     /// Measure inference on one thread: per-tick time of the graphs and of
     /// the whole session pipeline at each batch size, and the real-time
@@ -357,8 +363,12 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             ramp,
             json,
             api_key,
+            pose_format,
+            target,
         } => {
-            let plan = load_plan(url, sessions, duration, &wav, words.as_deref(), api_key)?;
+            let mut plan = load_plan(url, sessions, duration, &wav, words.as_deref(), api_key)?;
+            plan.pose_format = pose_format;
+            plan.target = target;
             load(plan, ramp, json.as_deref())
         }
         Command::Bench {

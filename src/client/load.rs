@@ -25,6 +25,7 @@ use super::connection::{
     ConnectionError, Received, Schedule, Writer, open, receive_until_end, send, send_end,
     send_words,
 };
+use crate::server::protocol::{PoseFormat, pose_from_binary};
 use crate::text::WordSpan;
 
 /// Latency a live frame may add and still count as on time: 33 ms, one
@@ -44,6 +45,10 @@ pub struct LoadPlan {
     /// Words of one pass of `samples`, repeated with each loop.
     pub words: Option<Arc<Vec<WordSpan>>>,
     pub chunk: Duration,
+    /// `json` or `binary` poses.
+    pub pose_format: PoseFormat,
+    /// A server target (rig) name to retarget onto, if any.
+    pub target: Option<String>,
 }
 
 /// What one session saw.
@@ -226,8 +231,11 @@ fn report(plan: &LoadPlan, results: Vec<SessionResult>) -> LoadReport {
 
 async fn run_session(plan: &LoadPlan, progress: &Progress) -> SessionResult {
     let mut result = SessionResult::default();
-    let start = json!({"type": "start", "sample_rate": plan.sample_rate, "encoding": "pcm_s16le",
-                       "transcript": plan.words.is_some()});
+    let mut start = json!({"type": "start", "sample_rate": plan.sample_rate, "encoding": "pcm_s16le",
+                           "transcript": plan.words.is_some(), "pose_format": plan.pose_format});
+    if let Some(target) = &plan.target {
+        start["target"] = json!(target);
+    }
     let (writer, mut reader, ready) = match open(&plan.url, plan.api_key.as_deref(), &start).await {
         Ok(opened) => opened,
         Err(error) => {
@@ -244,10 +252,11 @@ async fn run_session(plan: &LoadPlan, progress: &Progress) -> SessionResult {
     let mut seen = BTreeSet::new();
     let mut last_frame = None;
     let received = receive_until_end(&mut reader, |message, arrived| {
-        let Received::Json(pose) = message else {
-            return;
+        let frame = match message {
+            Received::Json(pose) => pose.frame.filter(|_| pose.kind == "pose"),
+            Received::Binary(bytes) => pose_from_binary(&bytes).ok().map(|(frame, _)| frame),
         };
-        let Some(frame) = pose.frame.filter(|_| pose.kind == "pose") else {
+        let Some(frame) = frame else {
             return;
         };
         result.received += 1;
