@@ -452,6 +452,20 @@ fn bad_targets_on_the_command_line_say_what_is_wrong() {
         message.contains("joints Hips -> Spine -> Hips form a cycle"),
         "{message}"
     );
+    let orphan = write(
+        "orphan.json",
+        &format!(
+            r#"{{"joints":[{},{}]}}"#,
+            joint("Hips", "Spine").replace(r#""parent":"Spine""#, r#""parent":null"#),
+            joint("Head", "Neck")
+        ),
+    );
+    let message = generate_failure(dir.path(), &["--target", &orphan]);
+    assert!(
+        message
+            .contains("orphan.json:1: joint 'Head': parent 'Neck' is not a joint of the skeleton"),
+        "{message}"
+    );
 
     let rig = |root: &str, child: &str| {
         format!(

@@ -469,7 +469,7 @@ async fn a_cpu_limit_below_one_session_holds_one_session_at_a_time() {
     assert_eq!(error["code"], "server_full");
     let message = error["message"].as_str().unwrap();
     assert!(
-        message.contains("--max-cpu-load") && message.contains("holds 0 sessions"),
+        message.contains("--max-cpu-load") && message.contains("the limit holds 0;"),
         "{message}"
     );
     assert_eq!(transcript.closed, Closed::Code(4029));

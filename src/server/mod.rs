@@ -208,6 +208,7 @@ impl AppState {
         }
         (!self.load.admits(open)).then(|| session::Full::Load {
             reading: self.load.reading(),
+            open,
             cpus: self.load.cpus(),
             max_load: self.load.max_load(),
         })

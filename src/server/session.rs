@@ -52,9 +52,11 @@ pub async fn serve(
 pub(super) enum Full {
     /// `--max-sessions` are open.
     Sessions(usize),
-    /// The measured load leaves no room (`--max-cpu-load`).
+    /// The measured load leaves no room (`--max-cpu-load`) beside `open`
+    /// sessions.
     Load {
         reading: super::capacity::Reading,
+        open: usize,
         cpus: f64,
         max_load: f64,
     },
@@ -68,18 +70,25 @@ impl Full {
             }
             Self::Load {
                 reading,
+                open,
                 cpus,
                 max_load,
             } => format!(
-                "the server holds {} sessions within its CPU limit ({:.0} % of {cpus} CPU, \
-                 --max-cpu-load) at {:.1} % each ({}), and that many are open; try again later",
-                reading.capacity,
+                "{open} sessions are open and the CPU limit ({:.0} % of {cpus} CPU, --max-cpu-load) \
+                 leaves no room for another: the load is {:.0} %, and at {:.1} % per session{} ({}) \
+                 the limit holds {}; try again later",
                 max_load * 100.0,
+                reading.load * 100.0,
                 reading.share * 100.0,
+                match reading.fixed > 0.0 {
+                    true => format!(" over a base of {:.1} %", reading.fixed * 100.0),
+                    false => String::new(),
+                },
                 match reading.measured {
                     true => "measured",
                     false => "estimated at startup",
                 },
+                reading.capacity,
             ),
         }
     }
