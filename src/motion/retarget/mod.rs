@@ -110,7 +110,14 @@ impl Retargeter {
         };
         let to_target = world_alignment(map, &source_roles, &rest, (source_hips, target_hips));
         let up = nearest_axis(to_target.transpose() * DVec3::Y);
-        let hips = HipsPlacement::new(source, target, (source_hips, target_hips), up, to_target);
+        let hips = HipsPlacement::new(
+            source,
+            target,
+            &rest,
+            (source_hips, target_hips),
+            up,
+            to_target,
+        );
         let mut bones: Vec<Option<DrivenBone>> = Vec::with_capacity(target.joints().len());
         for (t, joint) in target.joints().iter().enumerate() {
             let inherited = joint
@@ -393,13 +400,15 @@ impl HipsPlacement {
     fn new(
         source: &Skeleton,
         target: &Skeleton,
+        rest: &RestPoses,
         (source_hips, target_hips): (usize, usize),
         up: DVec3,
         to_target: DMat3,
     ) -> Self {
-        let (source_floor, source_height) = floor_under(source, source_hips, up);
+        let (source_floor, source_height) = floor_under(source, &rest.source, source_hips, up);
         let target_up = to_target * up;
-        let (target_under_hips, target_height) = floor_under(target, target_hips, target_up);
+        let (target_under_hips, target_height) =
+            floor_under(target, &rest.target, target_hips, target_up);
         // The target stands on its world's ground plane whatever its rest
         // height: Mixamo rigs rest with the hips at the origin and expect the
         // motion to lift them to standing height, as the source's does.
@@ -419,13 +428,13 @@ impl HipsPlacement {
     }
 }
 
-/// The point on the floor under joint `hips` at rest, and the hips' height.
-fn floor_under(skeleton: &Skeleton, hips: usize, up: DVec3) -> (DVec3, f64) {
-    let positions = rest_positions(skeleton);
+/// The point on the floor under joint `hips` at rest (`positions`: every
+/// joint's rest position), and the hips' height.
+fn floor_under(skeleton: &Skeleton, positions: &[DVec3], hips: usize, up: DVec3) -> (DVec3, f64) {
     let end_sites = skeleton
         .joints()
         .iter()
-        .zip(&positions)
+        .zip(positions)
         .filter_map(|(joint, at)| joint.end_site.map(|end| *at + end));
     let lowest = positions
         .iter()
