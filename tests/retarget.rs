@@ -1,7 +1,9 @@
 //! Retargeting the default model's poses onto other rigs, over a clip of
 //! real speech (cold_corpus of ../shared/data/speech-real): the Mixamo rig of
 //! ../shared/data/bvh (mixamorig names, T-pose) and the shipped Unity-named
-//! A-pose rig (models/rigs/unity-apose.bvh, smaller, XYZ channels). Every
+//! A-pose rig (models/rigs/unity-apose.bvh, smaller, XYZ channels), and the
+//! Mixamo rig as a glTF skin whose bones rest rotated as Blender exports them
+//! (models/rigs/mixamo-blender.glb). Every
 //! mapped bone points where its source bone points, hands stay on their side,
 //! palms are not turned over, and a session streamed with a target gives
 //! exactly what offline generation with that target writes.
@@ -20,6 +22,8 @@ use recell::stream::{Batcher, Pose, RotationFormat, Session, SessionOptions, gen
 
 const MIXAMO: &str = "../shared/data/bvh/test_freebvh.bvh";
 const UNITY_APOSE: &str = "models/rigs/unity-apose.bvh";
+const MIXAMO_GLB: &str = "models/rigs/mixamo-blender.glb";
+const MIXAMO_BVH: &str = "models/rigs/mixamo-tpose.bvh";
 
 fn model() -> Arc<Model> {
     static MODEL: OnceLock<Arc<Model>> = OnceLock::new();
@@ -213,6 +217,11 @@ fn an_a_pose_rig_with_unity_names_follows_the_model() {
     check_rig(UNITY_APOSE);
 }
 
+#[test]
+fn a_gltf_rig_whose_bones_rest_rotated_follows_the_model() {
+    check_rig(MIXAMO_GLB);
+}
+
 /// Height of joint `hips` over the lowest joint or end site, at rest (every
 /// rotation at zero), along Y.
 fn hip_height(skeleton: &Skeleton, hips: usize) -> f64 {
@@ -341,15 +350,16 @@ fn generate_failure(dir: &Path, extra: &[&str]) -> String {
     message
 }
 
-/// Runs `recell generate` on mary.wav onto the A-pose rig with `extra`
-/// arguments and reads the BVH it writes.
-fn generate_on_the_a_pose_rig(dir: &Path, extra: &[&str]) -> recell::motion::Motion {
-    let out = dir.join("generated.bvh");
+/// Runs `recell generate` on mary.wav onto `rig` with `extra` arguments
+/// and reads the BVH it writes.
+fn generate_onto(dir: &Path, rig: &str, extra: &[&str]) -> recell::motion::Motion {
+    let name = Path::new(rig).file_stem().unwrap().display().to_string();
+    let out = dir.join(format!("{name}.bvh"));
     let mut args = vec![
         "generate",
         MARY_WAV,
         "--target",
-        UNITY_APOSE,
+        rig,
         "-o",
         out.to_str().unwrap(),
     ];
@@ -366,7 +376,7 @@ fn generate_on_the_a_pose_rig(dir: &Path, extra: &[&str]) -> recell::motion::Mot
 #[test]
 fn generate_writes_the_bvh_on_the_target_rig() {
     let dir = tempfile::tempdir().unwrap();
-    let written = generate_on_the_a_pose_rig(dir.path(), &[]);
+    let written = generate_onto(dir.path(), UNITY_APOSE, &[]);
     let rig = recell::motion::Motion::read(Path::new(UNITY_APOSE)).unwrap();
     assert!(written.skeleton.same_hierarchy(&rig.skeleton));
     // Every frame's joints sit where the library's retargeting puts them, to
@@ -393,6 +403,36 @@ fn generate_writes_the_bvh_on_the_target_rig() {
 }
 
 #[test]
+fn a_glb_rig_moves_exactly_as_the_same_rig_in_bvh() {
+    // The same bones, one rig resting at zero rotations, the other with every
+    // bone rotated along itself: the BVH written for the glTF rig carries its
+    // nodes' absolute rotations, rest included, and every joint lands where
+    // it does on the BVH rig.
+    let dir = tempfile::tempdir().unwrap();
+    let from_glb = generate_onto(dir.path(), MIXAMO_GLB, &[]);
+    let from_bvh = generate_onto(dir.path(), MIXAMO_BVH, &[]);
+    assert_eq!(
+        from_glb.skeleton.joints().len(),
+        from_bvh.skeleton.joints().len()
+    );
+    assert_eq!(from_glb.frame_count(), from_bvh.frame_count());
+    let mut worst: f64 = 0.0;
+    for frame in 0..from_glb.frame_count() {
+        let glb = joint_positions(&from_glb.skeleton, from_glb.frame(frame));
+        let bvh = joint_positions(&from_bvh.skeleton, from_bvh.frame(frame));
+        for (joint, bvh_at) in from_bvh.skeleton.joints().iter().zip(&bvh) {
+            let at = glb[from_glb.skeleton.joint_index(&joint.name).unwrap()];
+            worst = worst.max(at.distance(*bvh_at));
+        }
+    }
+    assert!(worst < 1e-3, "{worst} cm apart");
+    // ...though its bones do rest rotated: the shoulder turned sideways.
+    let rig = recell::motion::load_skeleton(Path::new(MIXAMO_GLB)).unwrap();
+    let shoulder = &rig.joints()[rig.joint_index("mixamorig:LeftShoulder").unwrap()];
+    assert!(shoulder.rest_rotation.angle_between(glam::DQuat::IDENTITY) > 1.0);
+}
+
+#[test]
 fn a_joint_map_file_drives_only_the_joints_it_names() {
     let dir = tempfile::tempdir().unwrap();
     let map = dir.path().join("map.json");
@@ -401,7 +441,7 @@ fn a_joint_map_file_drives_only_the_joints_it_names() {
         r#"{"b_root": "Hips", "b_l_arm": "LeftUpperArm", "b_l_forearm": "LeftLowerArm"}"#,
     )
     .unwrap();
-    let written = generate_on_the_a_pose_rig(dir.path(), &["--map", map.to_str().unwrap()]);
+    let written = generate_onto(dir.path(), UNITY_APOSE, &["--map", map.to_str().unwrap()]);
     let skeleton = &written.skeleton;
     let rotation_channels = |joint: &str, frame: usize| {
         let index = skeleton.joint_index(joint).unwrap();
@@ -495,4 +535,20 @@ fn bad_targets_on_the_command_line_say_what_is_wrong() {
 
     let message = generate_failure(dir.path(), &["--map", &map]);
     assert!(message.contains("--target"), "{message}");
+
+    let not_gltf = write("broken.glb", "glTF but not really");
+    let message = generate_failure(dir.path(), &["--target", &not_gltf]);
+    assert!(
+        message.contains("broken.glb: not a glTF 2.0 file"),
+        "{message}"
+    );
+    let skinless = write(
+        "skinless.gltf",
+        r#"{"asset": {"version": "2.0"}, "nodes": [{"name": "Hips"}]}"#,
+    );
+    let message = generate_failure(dir.path(), &["--target", &skinless]);
+    assert!(
+        message.contains("skinless.gltf: the file has no skin"),
+        "{message}"
+    );
 }

@@ -21,6 +21,7 @@ use recell::stream::{RotationFormat, generate};
 
 const UNITY_APOSE: &str = "models/rigs/unity-apose.bvh";
 const MIXAMO: &str = "models/rigs/mixamo-tpose.bvh";
+const MIXAMO_GLB: &str = "models/rigs/mixamo-blender.glb";
 const BOBBY: &str = "tests/data/speech/bobby.wav";
 
 fn model() -> Arc<Model> {
@@ -127,6 +128,29 @@ async fn a_skeleton_sent_in_start_with_its_own_map_gets_binary_poses_on_it() {
     server.stop().await;
 }
 
+#[tokio::test]
+async fn a_gltf_rig_sent_inline_keeps_its_rest_rotations_on_the_wire() {
+    let server = server(&[]).await;
+    let rig = load_skeleton(Path::new(MIXAMO_GLB)).unwrap();
+    let (ready, transcript) =
+        stream(&server, start(json!({"skeleton": rig.to_json()}), "json")).await;
+    assert_eq!(ready["skeleton"], rig.to_json());
+    let shoulder = ready["skeleton"]["joints"]
+        .as_array()
+        .unwrap()
+        .iter()
+        .find(|j| j["name"] == "mixamorig:LeftShoulder")
+        .unwrap();
+    assert_eq!(shoulder["rest_rotation"].as_array().map(Vec::len), Some(4));
+    let expected: Vec<String> =
+        offline(Retargeter::load(&model().bundle.skeleton, Path::new(MIXAMO_GLB), None).unwrap())
+            .iter()
+            .map(|p| p.to_json())
+            .collect();
+    assert_eq!(transcript.pose_lines(), expected);
+    server.stop().await;
+}
+
 /// The `error` a start with this target gets, after checking its close.
 async fn refusal(server: &TestServer, target: Value) -> String {
     let mut client = Client::connect(&server.url()).await;
@@ -183,6 +207,14 @@ async fn bad_targets_are_refused_with_what_was_wrong_and_others_carry_on() {
         (
             skeleton(vec![joint("Chest", None), joint("Head", Some("Chest"))]),
             "no target joint is mapped to the source's hips 'b_root'",
+        ),
+        (
+            skeleton(vec![{
+                let mut hips = joint("Hips", None);
+                hips["rest_rotation"] = json!([0, 0, 0, 0]);
+                hips
+            }]),
+            "joint 'Hips': rest_rotation [0.0, 0.0, 0.0, 0.0] is not a rotation",
         ),
         (
             json!({"skeleton": {"joints": [joint("Hips", None)]}, "map": {"b_nose": "Hips"}}),

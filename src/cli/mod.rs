@@ -155,7 +155,8 @@ pub enum Command {
         #[arg(long, default_value = "euler_zxy_deg", value_parser = parse_rotation)]
         rotation: RotationFormat,
         /// Retarget the poses onto this rig: a BVH file (its hierarchy and
-        /// rest pose; its motion is ignored) or a JSON skeleton file.
+        /// rest pose; its motion is ignored), a glTF/GLB file (its first
+        /// skin) or a JSON skeleton file.
         #[arg(long)]
         target: Option<PathBuf>,
         /// The joint map for --target: a JSON object of model joint name to
@@ -272,8 +273,8 @@ pub enum Command {
         /// Seconds of measurement per batch size and kind.
         #[arg(long, default_value_t = 3.0)]
         seconds: f64,
-        /// Also time retargeting the speech's poses onto this rig (a BVH or
-        /// JSON skeleton file); repeatable.
+        /// Also time retargeting the speech's poses onto this rig (a BVH,
+        /// glTF/GLB or JSON skeleton file); repeatable.
         #[arg(long)]
         target: Vec<PathBuf>,
     },

@@ -7,7 +7,7 @@ use std::fmt::Write as _;
 use std::io::Write;
 use std::path::Path;
 
-use glam::DVec3;
+use glam::{DQuat, DVec3};
 
 use super::skeleton::{Channel, Joint, Skeleton};
 use crate::error::{FileError, SyntaxError, create_file, read_text};
@@ -255,6 +255,7 @@ impl<'a> HierarchyParser<'a> {
             offset: DVec3::ZERO,
             channels: Vec::new(),
             end_site: None,
+            rest_rotation: DQuat::IDENTITY,
         });
         let mut has_offset = false;
         loop {

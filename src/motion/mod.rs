@@ -4,6 +4,7 @@
 
 pub mod bvh;
 pub mod codec;
+pub mod gltf_rig;
 pub mod kinematics;
 pub mod pose;
 pub mod retarget;
@@ -18,15 +19,16 @@ use std::path::Path;
 
 use crate::error::FileError;
 
-/// Loads a skeleton from a `.json` skeleton file or from a BVH file's hierarchy.
+/// Loads a skeleton from a `.json` skeleton file, a glTF skin (`.gltf`,
+/// `.glb`) or a BVH file's hierarchy (any other name).
 pub fn load_skeleton(path: &Path) -> Result<Skeleton, FileError> {
-    let is_json = path
+    let extension = path
         .extension()
-        .is_some_and(|e| e.eq_ignore_ascii_case("json"));
-    if is_json {
-        Skeleton::load_json(path)
-    } else {
-        Motion::read(path).map(|m| m.skeleton)
+        .map(|e| e.to_string_lossy().to_ascii_lowercase());
+    match extension.as_deref() {
+        Some("json") => Skeleton::load_json(path),
+        Some("gltf" | "glb") => gltf_rig::load(path),
+        _ => Motion::read(path).map(|m| m.skeleton),
     }
 }
 

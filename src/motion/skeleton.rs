@@ -1,13 +1,14 @@
 //! The skeleton: joints in BVH column order, each with its parent, bone
-//! offset, channels and optional end site. It loads from a BVH hierarchy or
-//! from the JSON form of ../shared/reference/genea2022-skeleton.json, and is
-//! written back in that JSON form (dataset manifests, model bundles).
+//! offset, channels, rest rotation and optional end site. It loads from a BVH
+//! hierarchy, from a glTF skin (`gltf_rig`) or from the JSON form of
+//! ../shared/reference/genea2022-skeleton.json, and is written back in that
+//! JSON form (dataset manifests, model bundles, `ready.skeleton`).
 
 use std::collections::HashMap;
 use std::ops::Range;
 use std::path::Path;
 
-use glam::{DMat3, DVec3};
+use glam::{DMat3, DQuat, DVec3};
 use serde::{Deserialize, Serialize};
 
 use super::rotation::{Axis, EulerOrder};
@@ -53,6 +54,10 @@ pub struct Joint {
     pub offset: DVec3,
     pub channels: Vec<Channel>,
     pub end_site: Option<DVec3>,
+    /// The joint's local rotation in the rig's rest pose: the identity in BVH
+    /// (whose rest pose is every channel at zero), a glTF node's own rotation.
+    /// A pose's local rotations are absolute, rest included.
+    pub rest_rotation: DQuat,
 }
 
 impl Joint {
@@ -197,6 +202,8 @@ impl Skeleton {
                 offset: j.offset.to_array(),
                 channels: j.channels.iter().map(|c| c.name()).collect(),
                 end_site: j.end_site.map(|e| e.to_array()),
+                rest_rotation: (j.rest_rotation != DQuat::IDENTITY)
+                    .then(|| j.rest_rotation.to_array()),
             })
             .collect();
         serde_json::to_value(SkeletonJson { joints }).expect("a skeleton serialises")
@@ -215,6 +222,9 @@ struct JointJson {
     offset: [f64; 3],
     channels: Vec<String>,
     end_site: Option<[f64; 3]>,
+    /// x, y, z, w; absent for the identity.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    rest_rotation: Option<[f64; 4]>,
 }
 
 impl SkeletonJson {
@@ -241,16 +251,37 @@ impl SkeletonJson {
                         .ok_or_else(|| format!("joint '{}': unknown channel '{c}'", j.name))
                 })
                 .collect::<Result<_, _>>()?;
+            let rest_rotation = match j.rest_rotation {
+                None => DQuat::IDENTITY,
+                Some(q) => rest_rotation(q).ok_or_else(|| {
+                    format!(
+                        "joint '{}': rest_rotation {q:?} is not a rotation (a quaternion x, y, z, w of non-zero length)",
+                        j.name
+                    )
+                })?,
+            };
             joints.push(Joint {
                 name: j.name.clone(),
                 parent,
                 offset: DVec3::from_array(j.offset),
                 channels,
                 end_site: j.end_site.map(DVec3::from_array),
+                rest_rotation,
             });
         }
         Skeleton::new(joints)
     }
+}
+
+/// The unit quaternion of x, y, z, w, if they are finite and not all zero;
+/// one already of unit length is kept as it is, so that it round-trips.
+fn rest_rotation([x, y, z, w]: [f64; 4]) -> Option<DQuat> {
+    let q = DQuat::from_xyzw(x, y, z, w);
+    if !q.is_finite() || q.length() <= 1e-6 {
+        return None;
+    }
+    let unit = (q.length_squared() - 1.0).abs() < 1e-12;
+    Some(if unit { q } else { q.normalize() })
 }
 
 /// Why joint `joint`'s parent `parent` is not among the joints before it:
@@ -338,6 +369,28 @@ mod tests {
     }
 
     #[test]
+    fn rest_rotations_round_trip_and_bad_ones_are_named() {
+        let text = r#"{"joints":[{"name":"r","parent":null,"offset":[0,0,0],"channels":[],"end_site":null,"rest_rotation":[0,0,2,0]}]}"#;
+        let s = Skeleton::from_json(text).unwrap();
+        assert_eq!(
+            s.joints()[0].rest_rotation,
+            DQuat::from_xyzw(0.0, 0.0, 1.0, 0.0)
+        );
+        assert_eq!(Skeleton::from_json(&s.to_json().to_string()).unwrap(), s);
+        assert!(
+            genea().to_json()["joints"][0]
+                .get("rest_rotation")
+                .is_none()
+        );
+        let err = Skeleton::from_json(&text.replace("[0,0,2,0]", "[0,0,0,0]")).unwrap_err();
+        assert!(
+            err.message
+                .contains("joint 'r': rest_rotation [0.0, 0.0, 0.0, 0.0]"),
+            "{err}"
+        );
+    }
+
+    #[test]
     fn partial_rotation_channels_get_a_full_order() {
         let joint = Joint {
             name: "j".into(),
@@ -345,6 +398,7 @@ mod tests {
             offset: DVec3::ZERO,
             channels: vec![Channel::Rotation(Axis::Y)],
             end_site: None,
+            rest_rotation: DQuat::IDENTITY,
         };
         assert_eq!(joint.rotation_order().to_string(), "YXZ");
     }

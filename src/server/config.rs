@@ -57,10 +57,11 @@ pub struct ServerConfig {
     #[arg(long, env = "RECELL_GRACE_SECONDS", default_value_t = 10.0, value_parser = positive_seconds)]
     pub grace_seconds: f64,
     /// A rig that sessions may name as their `target`: NAME=RIG or
-    /// NAME=RIG,MAP (a BVH or JSON skeleton file, and a joint map JSON file;
-    /// without one the map is found from the joint names). Repeat the flag
-    /// for several rigs (RECELL_TARGETS: separated by `;`). Without it, the
-    /// rigs shipped in models/rigs are offered (mixamo-tpose, unity-apose).
+    /// NAME=RIG,MAP (a BVH, glTF/GLB or JSON skeleton file, and a joint map
+    /// JSON file; without one the map is found from the joint names). Repeat
+    /// the flag for several rigs (RECELL_TARGETS: separated by `;`). Without
+    /// it, the rigs shipped in models/rigs are offered (mixamo-blender,
+    /// mixamo-tpose, unity-apose).
     #[arg(
         long = "target",
         env = "RECELL_TARGETS",

@@ -26,7 +26,8 @@ pub struct TargetFile {
 
 impl TargetFile {
     /// The rigs shipped in models/rigs (beside the binary, else in the source
-    /// tree), each named by its file name without `.bvh`.
+    /// tree): its BVH and glTF files, each named by its file name without the
+    /// extension.
     pub fn shipped() -> Vec<TargetFile> {
         let Some(dir) = crate::install::candidates("models/rigs")
             .into_iter()
@@ -39,7 +40,10 @@ impl TargetFile {
             .flatten()
             .flatten()
             .map(|entry| entry.path())
-            .filter(|path| path.extension().is_some_and(|e| e == "bvh"))
+            .filter(|path| {
+                let extension = path.extension().and_then(|e| e.to_str());
+                matches!(extension, Some("bvh" | "glb" | "gltf"))
+            })
             .filter_map(|rig| {
                 let name = rig.file_stem()?.to_str()?.to_string();
                 Some(TargetFile {

@@ -257,33 +257,38 @@ test('a WAV from the file input gets exactly the frames of `recell generate`, an
   }
 });
 
-test('a character on another rig streams the poses retargeted, and downloads as `recell generate --target` writes', LIMIT, async () => {
-  const scratch = mkdtempSync(join(tmpdir(), 'recell-browser-'));
-  try {
-    const { page, problems } = await openDemo(shared.url);
-    await page.selectOption('#character', 'unity-apose');
-    await page.check('input[value="file"]');
-    await page.setInputFiles('#audio-file', mary);
-    await page.click('#start');
-    await waitForState(page, ['done']);
-    const ready = await page.evaluate(() => window.recellDemo.ready);
-    assert.equal(ready.target, 'unity-apose');
-    assert.ok(ready.skeleton.joints.some((joint) => joint.name === 'LeftUpperArm'), 'the Unity-named rig');
-    const box = await page.evaluate(() => window.recellDemo.figureBox());
-    assert.ok(box.width > 50 && box.height > 100, `the character is on screen: ${JSON.stringify(box)}`);
-    await page.screenshot({ path: join(artifacts, 'character-unity-apose.png') });
-    const [download] = await Promise.all([page.waitForEvent('download'), page.click('#download')]);
-    const bvh = join(scratch, 'download.bvh');
-    await download.saveAs(bvh);
-    const offlineBvh = join(scratch, 'mary-unity.bvh');
-    execFileSync(recell, ['generate', mary, '--target', resolve(root, 'models/rigs/unity-apose.bvh'), '-o', offlineBvh], { cwd: root });
-    assertSameMotion(bvh, offlineBvh);
-    assert.deepEqual(problems, []);
-    await page.close();
-  } finally {
-    rmSync(scratch, { recursive: true, force: true });
-  }
-});
+for (const [character, rigFile, armJoint] of [
+  ['unity-apose', 'unity-apose.bvh', 'LeftUpperArm'],
+  ['mixamo-blender', 'mixamo-blender.glb', 'mixamorig:LeftArm'],
+]) {
+  test(`a character on another rig (${rigFile}) streams the poses retargeted, and downloads as \`recell generate --target\` writes`, LIMIT, async () => {
+    const scratch = mkdtempSync(join(tmpdir(), 'recell-browser-'));
+    try {
+      const { page, problems } = await openDemo(shared.url);
+      await page.selectOption('#character', character);
+      await page.check('input[value="file"]');
+      await page.setInputFiles('#audio-file', mary);
+      await page.click('#start');
+      await waitForState(page, ['done']);
+      const ready = await page.evaluate(() => window.recellDemo.ready);
+      assert.equal(ready.target, character);
+      assert.ok(ready.skeleton.joints.some((joint) => joint.name === armJoint), `the rig of ${rigFile}`);
+      const box = await page.evaluate(() => window.recellDemo.figureBox());
+      assert.ok(box.width > 50 && box.height > 100, `the character is on screen: ${JSON.stringify(box)}`);
+      await page.screenshot({ path: join(artifacts, `character-${character}.png`) });
+      const [download] = await Promise.all([page.waitForEvent('download'), page.click('#download')]);
+      const bvh = join(scratch, 'download.bvh');
+      await download.saveAs(bvh);
+      const offlineBvh = join(scratch, `mary-${character}.bvh`);
+      execFileSync(recell, ['generate', mary, '--target', resolve(root, 'models/rigs', rigFile), '-o', offlineBvh], { cwd: root });
+      assertSameMotion(bvh, offlineBvh);
+      assert.deepEqual(problems, []);
+      await page.close();
+    } finally {
+      rmSync(scratch, { recursive: true, force: true });
+    }
+  });
+}
 
 test('a denied microphone is named, and the page stays usable', LIMIT, async () => {
   // A (fake) microphone, but no fake permission prompt: headless Chromium answers it with a denial.

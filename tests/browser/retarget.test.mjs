@@ -2,7 +2,10 @@
 // shipped rig (models/rigs) must load in three.js's BVHLoader with one bone
 // per joint and end site of the rig, in the rig's order, and, played by an
 // AnimationMixer, put every joint where recell's own forward kinematics
-// (`recell positions`) puts it. Runs in Node, no browser needed.
+// (`recell positions`) puts it. The glTF rig (mixamo-blender.glb, its
+// bones resting rotated under a scaled Armature node) loads in GLTFLoader,
+// and the stream's quaternions set on its nodes as they come put every joint
+// there too. Runs in Node, no browser needed.
 //
 //   cd tests/browser && npm ci && RECELL_BIN=../../target/release/recell node --test retarget.test.mjs
 
@@ -15,6 +18,7 @@ import { after, test } from 'node:test';
 import { fileURLToPath } from 'node:url';
 import { AnimationMixer, PropertyBinding, Vector3 } from 'three';
 import { BVHLoader } from 'three/examples/jsm/loaders/BVHLoader.js';
+import { GLTFLoader } from 'three/examples/jsm/loaders/GLTFLoader.js';
 
 const here = dirname(fileURLToPath(import.meta.url));
 const root = resolve(here, '../..');
@@ -80,3 +84,38 @@ for (const rig of ['mixamo-tpose.bvh', 'unity-apose.bvh']) {
     }
   });
 }
+
+test('poses retargeted onto a glTF rig set on its nodes put every joint where recell computes it', async () => {
+  const rigPath = resolve(root, 'models/rigs/mixamo-blender.glb');
+  const bvh = join(work, 'mary-glb.bvh');
+  const jsonl = join(work, 'mary-glb.jsonl');
+  const positions = join(work, 'mary-glb.npy');
+  execFileSync(recell, ['generate', speech, '--target', rigPath, '-o', bvh], { stdio: 'pipe' });
+  execFileSync(recell, ['generate', speech, '--target', rigPath, '--rotation', 'quat_xyzw', '-o', jsonl], { stdio: 'pipe' });
+  execFileSync(recell, ['positions', bvh, '-o', positions], { stdio: 'pipe' });
+
+  const bytes = readFileSync(rigPath);
+  const gltf = await new GLTFLoader().parseAsync(bytes.buffer.slice(bytes.byteOffset, bytes.byteOffset + bytes.length), '');
+  const names = hierarchyNames(readFileSync(bvh, 'utf8'));
+  // GLTFLoader sanitises node names as it loads them (mixamorig:Hips -> mixamorigHips).
+  const nodes = names.map((name) => gltf.scene.getObjectByName(PropertyBinding.sanitizeNodeName(name)));
+  assert.ok(nodes.every(Boolean), 'every joint of the rig is a node of the loaded scene');
+  const armatureScale = gltf.scene.getObjectByName('Armature').scale.x;
+  assert.equal(armatureScale, 0.01);
+
+  const poses = readFileSync(jsonl, 'utf8').trim().split('\n').map((line) => JSON.parse(line));
+  const expected = readNpy(positions);
+  assert.equal(poses.length, expected.length);
+  for (const frame of [0, Math.floor(poses.length / 2), poses.length - 1]) {
+    const { root: hips, rotations } = poses[frame];
+    nodes[0].position.fromArray(hips);
+    nodes.forEach((node, j) => node.quaternion.fromArray(rotations[j]));
+    gltf.scene.updateMatrixWorld(true);
+    nodes.forEach((node, index) => {
+      const at = node.getWorldPosition(new Vector3()).divideScalar(armatureScale);
+      const want = expected[frame].subarray(3 * index, 3 * index + 3);
+      const off = Math.hypot(at.x - want[0], at.y - want[1], at.z - want[2]);
+      assert.ok(off < 0.01, `frame ${frame} ${names[index]}: ${off} cm from recell's position`);
+    });
+  }
+});

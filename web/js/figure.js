@@ -61,6 +61,8 @@ export class Rig {
       const node = new THREE.Object3D();
       node.name = joint.name;
       node.position.fromArray(joint.offset);
+      // A glTF rig rests with its bones turned; poses replace it with absolute rotations.
+      if (joint.rest_rotation) node.quaternion.fromArray(joint.rest_rotation);
       const parent = joint.parent === null ? this.root : this.nodes[this.byName.get(joint.parent)];
       if (!parent) throw new Error(`skeleton: joint ${joint.name} names an unknown parent ${joint.parent}`);
       parent.add(node);

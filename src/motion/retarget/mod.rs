@@ -6,8 +6,9 @@
 //! where a bone points at a mapped child, it is then aimed exactly where the
 //! source's corresponding bone points. The hips are placed as the source's
 //! are, scaled by the ratio of the hip heights. Rest poses are the skeletons'
-//! own: every rotation channel at zero, as in BVH. Pure and synchronous, cheap
-//! enough to run for every frame of every session.
+//! own: every joint at its rest rotation (zero in BVH, a glTF node's rotation),
+//! and the poses' local rotations are absolute, rest included. Pure and
+//! synchronous, cheap enough to run for every frame of every session.
 
 mod map;
 mod names;
@@ -49,6 +50,10 @@ pub struct Retargeter {
     bones: Vec<Option<DrivenBone>>,
     /// Source world axes to target world axes.
     to_target: DMat3,
+    /// Per source joint, the inverse of its world rotation at rest.
+    source_rest_inverse: Vec<DMat3>,
+    /// Per target joint, its world rotation at rest.
+    target_rest: Vec<DMat3>,
     hips: HipsPlacement,
 }
 
@@ -65,8 +70,7 @@ struct DrivenBone {
 struct Aim {
     /// The source joint that the source bone points at.
     source_end: usize,
-    /// The target bone's direction at rest (its own frame: rest rotations
-    /// are the identity).
+    /// The target bone's direction at rest, in the target's world.
     rest_direction: DVec3,
 }
 
@@ -105,8 +109,8 @@ impl Retargeter {
                 RetargetError::NoTargetHips(source.joints()[source_hips].name.clone())
             })?;
         let rest = RestPoses {
-            source: rest_positions(source),
-            target: rest_positions(target),
+            source: WorldPose::at_rest(source),
+            target: WorldPose::at_rest(target),
         };
         let to_target = world_alignment(map, &source_roles, &rest, (source_hips, target_hips));
         let up = nearest_axis(to_target.transpose() * DVec3::Y);
@@ -127,8 +131,8 @@ impl Retargeter {
                 let aim = aim_of(map, target, source, &source_roles, &rest, t);
                 let rest_alignment = match &aim {
                     Some(aim) => {
-                        let source_direction =
-                            to_target * (rest.source[aim.source_end] - rest.source[s]);
+                        let source_direction = to_target
+                            * (rest.source.positions[aim.source_end] - rest.source.positions[s]);
                         arc(aim.rest_direction, source_direction)
                     }
                     None => inherited.unwrap_or(DMat3::IDENTITY),
@@ -145,11 +149,18 @@ impl Retargeter {
             target: target.clone(),
             bones,
             to_target,
+            source_rest_inverse: rest
+                .source
+                .rotations
+                .iter()
+                .map(|r| r.transpose())
+                .collect(),
+            target_rest: rest.target.rotations,
             hips,
         })
     }
 
-    /// The retargeting onto the skeleton of a BVH or JSON skeleton file, with
+    /// The retargeting onto the skeleton of a BVH, glTF/GLB or JSON skeleton file, with
     /// the joint map of a JSON file or the automatic one; errors name the file.
     pub fn load(source: &Skeleton, target: &Path, map: Option<&Path>) -> Result<Self, FileError> {
         let skeleton = load_skeleton(target)?;
@@ -174,24 +185,29 @@ impl Retargeter {
     /// joint) from source pose features of the same form, in double precision
     /// (the identity onto the source's own skeleton holds to 1e-9 rad).
     pub fn apply(&self, source_features: &[f32]) -> Vec<f64> {
-        let source = world_pose(&self.source, source_features);
+        let source = WorldPose::of_features(&self.source, source_features);
         let to_target = self.to_target;
         let joints = self.target.joints();
         let mut world = Vec::with_capacity(joints.len());
         let mut position = Vec::with_capacity(joints.len());
+        // Per target joint, its world rotation relative to its rest one.
+        let mut turns: Vec<DMat3> = Vec::with_capacity(joints.len());
         let mut out = vec![0.0; 3 + 3 * joints.len()];
         for (t, joint) in joints.iter().enumerate() {
             let (parent_world, parent_position) = joint
                 .parent
                 .map_or((DMat3::IDENTITY, DVec3::ZERO), |p| (world[p], position[p]));
-            let rotation = match &self.bones[t] {
-                Some(bone) => bone.world_rotation(&source, to_target),
-                None => parent_world,
+            // An unmapped joint turns with its parent: its local rotation stays its rest one.
+            let turn = match &self.bones[t] {
+                Some(bone) => bone.turn(&source, &self.source_rest_inverse, to_target),
+                None => joint.parent.map_or(DMat3::IDENTITY, |p| turns[p]),
             };
+            let rotation = turn * self.target_rest[t];
             let local = matrix_to_rotvec(&(parent_world.transpose() * rotation));
             write_vector(&mut out[3 + 3 * t..6 + 3 * t], local);
             position.push(parent_position + parent_world * joint.offset);
             world.push(rotation);
+            turns.push(turn);
         }
         let hips = &self.hips;
         let wanted = hips.target_floor
@@ -203,9 +219,12 @@ impl Retargeter {
 }
 
 impl DrivenBone {
-    fn world_rotation(&self, source: &WorldPose, to_target: DMat3) -> DMat3 {
-        let transferred =
-            to_target * source.rotations[self.source] * to_target.transpose() * self.rest_alignment;
+    /// The target bone's world rotation relative to its rest one: the source
+    /// bone's relative to its rest, in the target's axes, after the rest
+    /// alignment.
+    fn turn(&self, source: &WorldPose, source_rest_inverse: &[DMat3], to_target: DMat3) -> DMat3 {
+        let source_turn = source.rotations[self.source] * source_rest_inverse[self.source];
+        let transferred = to_target * source_turn * to_target.transpose() * self.rest_alignment;
         let Some(aim) = &self.aim else {
             return transferred;
         };
@@ -241,18 +260,8 @@ fn inherited_alignment(
 }
 
 struct RestPoses {
-    source: Vec<DVec3>,
-    target: Vec<DVec3>,
-}
-
-/// Joint positions with every rotation at zero: the offsets summed.
-fn rest_positions(skeleton: &Skeleton) -> Vec<DVec3> {
-    let mut positions: Vec<DVec3> = Vec::with_capacity(skeleton.joints().len());
-    for joint in skeleton.joints() {
-        let parent = joint.parent.map_or(DVec3::ZERO, |p| positions[p]);
-        positions.push(parent + joint.offset);
-    }
-    positions
+    source: WorldPose,
+    target: WorldPose,
 }
 
 /// The bone of target joint `t` points at one of its mapped children (the
@@ -272,7 +281,8 @@ fn aim_of(
     let has_length = |c: usize| {
         let end = map.source_of(c).expect("a mapped child");
         let long = |a: DVec3, b: DVec3| (a - b).length() > 1e-6;
-        long(rest.target[c], rest.target[t]) && long(rest.source[end], rest.source[s])
+        long(rest.target.positions[c], rest.target.positions[t])
+            && long(rest.source.positions[end], rest.source.positions[s])
     };
     let children: Vec<usize> = (t + 1..target.joints().len())
         .filter(|&c| map.source_of(c).is_some() && map.mapped_ancestor(target, c) == Some(t))
@@ -296,7 +306,7 @@ fn aim_of(
     debug_assert!(is_ancestor(source, s, source_end));
     Some(Aim {
         source_end,
-        rest_direction: rest.target[chosen] - rest.target[t],
+        rest_direction: rest.target.positions[chosen] - rest.target.positions[t],
     })
 }
 
@@ -326,8 +336,8 @@ fn world_alignment(
 ) -> DMat3 {
     let pair_direction = |from: (usize, usize), to: (usize, usize)| {
         (
-            rest.source[to.1] - rest.source[from.1],
-            rest.target[to.0] - rest.target[from.0],
+            rest.source.positions[to.1] - rest.source.positions[from.1],
+            rest.target.positions[to.0] - rest.target.positions[from.0],
         )
     };
     let role_of_pair = |(_, s): (usize, usize)| source_roles[s];
@@ -337,8 +347,9 @@ fn world_alignment(
             role_of_pair(p).is_some_and(|r| matches!(r.bone, Bone::Spine | Bone::Neck | Bone::Head))
         })
         .max_by(|a, b| {
-            let height =
-                |p: &(usize, usize)| (rest.source[p.1] - rest.source[source_hips]).length();
+            let height = |p: &(usize, usize)| {
+                (rest.source.positions[p.1] - rest.source.positions[source_hips]).length()
+            };
             height(a).total_cmp(&height(b))
         });
     let Some(trunk) = trunk else {
@@ -428,14 +439,14 @@ impl HipsPlacement {
     }
 }
 
-/// The point on the floor under joint `hips` at rest (`positions`: every
-/// joint's rest position), and the hips' height.
-fn floor_under(skeleton: &Skeleton, positions: &[DVec3], hips: usize, up: DVec3) -> (DVec3, f64) {
+/// The point on the floor under joint `hips` at rest, and the hips' height.
+fn floor_under(skeleton: &Skeleton, rest: &WorldPose, hips: usize, up: DVec3) -> (DVec3, f64) {
+    let positions = &rest.positions;
     let end_sites = skeleton
         .joints()
         .iter()
-        .zip(positions)
-        .filter_map(|(joint, at)| joint.end_site.map(|end| *at + end));
+        .zip(positions.iter().zip(&rest.rotations))
+        .filter_map(|(joint, (at, rotation))| joint.end_site.map(|end| *at + *rotation * end));
     let lowest = positions
         .iter()
         .copied()
@@ -452,32 +463,48 @@ struct WorldPose {
     positions: Vec<DVec3>,
 }
 
-fn world_pose(skeleton: &Skeleton, features: &[f32]) -> WorldPose {
-    let vector = |at: usize| {
-        DVec3::new(
-            features[at].into(),
-            features[at + 1].into(),
-            features[at + 2].into(),
-        )
-    };
-    let joints = skeleton.joints();
-    let mut pose = WorldPose {
-        rotations: Vec::with_capacity(joints.len()),
-        positions: Vec::with_capacity(joints.len()),
-    };
-    for (index, joint) in joints.iter().enumerate() {
-        let local = rotvec_to_matrix(vector(3 + 3 * index));
-        let (rotation, position) = match joint.parent {
-            Some(p) => (
-                pose.rotations[p] * local,
-                pose.positions[p] + pose.rotations[p] * joint.offset,
-            ),
-            None => (local, vector(0)),
+impl WorldPose {
+    /// The pose of pose features (root position, a rotation vector per joint).
+    fn of_features(skeleton: &Skeleton, features: &[f32]) -> Self {
+        let vector = |at: usize| {
+            DVec3::new(
+                features[at].into(),
+                features[at + 1].into(),
+                features[at + 2].into(),
+            )
         };
-        pose.rotations.push(rotation);
-        pose.positions.push(position);
+        Self::new(skeleton, vector(0), |index| {
+            rotvec_to_matrix(vector(3 + 3 * index))
+        })
     }
-    pose
+
+    /// The rest pose: every joint at its rest rotation, the root at its offset.
+    fn at_rest(skeleton: &Skeleton) -> Self {
+        let joints = skeleton.joints();
+        Self::new(skeleton, joints[0].offset, |index| {
+            DMat3::from_quat(joints[index].rest_rotation)
+        })
+    }
+
+    fn new(skeleton: &Skeleton, root: DVec3, local: impl Fn(usize) -> DMat3) -> Self {
+        let joints = skeleton.joints();
+        let mut pose = Self {
+            rotations: Vec::with_capacity(joints.len()),
+            positions: Vec::with_capacity(joints.len()),
+        };
+        for (index, joint) in joints.iter().enumerate() {
+            let (rotation, position) = match joint.parent {
+                Some(p) => (
+                    pose.rotations[p] * local(index),
+                    pose.positions[p] + pose.rotations[p] * joint.offset,
+                ),
+                None => (local(index), root),
+            };
+            pose.rotations.push(rotation);
+            pose.positions.push(position);
+        }
+        pose
+    }
 }
 
 fn write_vector(out: &mut [f64], v: DVec3) {

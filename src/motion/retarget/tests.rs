@@ -1,7 +1,7 @@
 use std::path::Path;
 
 use super::*;
-use crate::motion::load_skeleton;
+use crate::motion::{Joint, load_skeleton};
 
 fn genea() -> Skeleton {
     load_skeleton(Path::new("../shared/reference/genea2022-skeleton.json")).unwrap()
@@ -37,14 +37,14 @@ fn angle_between(a: &DMat3, b: &DMat3) -> f64 {
     matrix_to_rotvec(&(a.transpose() * *b)).length()
 }
 
-#[test]
-fn onto_its_own_skeleton_it_is_the_identity() {
-    let skeleton = genea();
-    let map = JointMap::automatic(&skeleton, &skeleton).unwrap();
+/// Retargeting `skeleton` onto itself gives back every pose of `seeds`,
+/// rotations and root alike, within 1e-9.
+fn assert_identity(skeleton: &Skeleton, seeds: std::ops::Range<u32>) {
+    let map = JointMap::automatic(skeleton, skeleton).unwrap();
     assert_eq!(map.pairs().count(), skeleton.joints().len());
-    let retargeter = Retargeter::new(&skeleton, &skeleton, &map).unwrap();
-    for seed in 1..5 {
-        let source = pose(&skeleton, seed);
+    let retargeter = Retargeter::new(skeleton, skeleton, &map).unwrap();
+    for seed in seeds {
+        let source = pose(skeleton, seed);
         let source_f64: Vec<f64> = source.iter().map(|&v| v.into()).collect();
         let target = retargeter.apply(&source);
         for joint in 0..skeleton.joints().len() {
@@ -60,6 +60,75 @@ fn onto_its_own_skeleton_it_is_the_identity() {
                 "root {axis}"
             );
         }
+    }
+}
+
+#[test]
+fn onto_its_own_skeleton_it_is_the_identity() {
+    assert_identity(&genea(), 1..5);
+}
+
+/// `skeleton` with a rest rotation on every joint (turned as by `pose`) and
+/// the offsets and end sites turned back, so that it stands exactly as before:
+/// a rig as glTF exporters write them, whose bones rest rotated.
+fn with_rest_rotations(skeleton: &Skeleton, seed: u32) -> Skeleton {
+    let turns = pose(skeleton, seed);
+    let mut world_rest: Vec<DMat3> = Vec::new();
+    let joints = skeleton.joints().iter().enumerate().map(|(index, joint)| {
+        let local = rotvec_to_matrix(glam::Vec3::from_slice(&turns[3 + 3 * index..]).as_dvec3());
+        let parent = joint.parent.map_or(DMat3::IDENTITY, |p| world_rest[p]);
+        world_rest.push(parent * local);
+        Joint {
+            offset: parent.transpose() * joint.offset,
+            end_site: joint
+                .end_site
+                .map(|end| world_rest[index].transpose() * end),
+            rest_rotation: DQuat::from_mat3(&local),
+            ..joint.clone()
+        }
+    });
+    let joints: Vec<Joint> = joints.collect();
+    Skeleton::new(joints).unwrap()
+}
+
+#[test]
+fn rest_rotations_on_both_sides_keep_the_identity() {
+    assert_identity(&with_rest_rotations(&genea(), 7), 1..3);
+}
+
+#[test]
+fn a_rig_whose_bones_rest_rotated_moves_as_the_same_rig_without() {
+    let source = genea();
+    let plain = mixamo();
+    let rotated = with_rest_rotations(&plain, 11);
+    let onto = |target: &Skeleton| {
+        let map = JointMap::automatic(&source, target).unwrap();
+        Retargeter::new(&source, target, &map).unwrap()
+    };
+    let (plain_retargeter, rotated_retargeter) = (onto(&plain), onto(&rotated));
+    let head_top = rotated.joint_index("mixamorig:HeadTop_End").unwrap();
+    for seed in 1..4 {
+        let features = pose(&source, seed);
+        let as_f32 = |v: Vec<f64>| v.iter().map(|&x| x as f32).collect::<Vec<f32>>();
+        let plain_features = plain_retargeter.apply(&features);
+        let rotated_features = rotated_retargeter.apply(&features);
+        let expected = WorldPose::of_features(&plain, &as_f32(plain_features));
+        let moved = WorldPose::of_features(&rotated, &as_f32(rotated_features.clone()));
+        for (joint, (want, have)) in expected.positions.iter().zip(&moved.positions).enumerate() {
+            let apart = want.distance(*have);
+            assert!(
+                apart < 1e-3,
+                "seed {seed}, {}: {apart} cm apart",
+                plain.joints()[joint].name
+            );
+        }
+        // An unmapped joint keeps its own rest rotation, not the identity.
+        let rest = DMat3::from_quat(rotated.joints()[head_top].rest_rotation);
+        let angle = angle_between(&rotation_at(&rotated_features, head_top), &rest);
+        assert!(
+            angle < 1e-9,
+            "HeadTop_End: {angle} rad from its rest rotation"
+        );
     }
 }
 
@@ -106,8 +175,8 @@ fn aimed_bones_point_where_the_source_bones_point() {
             .iter()
             .map(|&v| v as f32)
             .collect();
-        let from = world_pose(&source, &source_features);
-        let to = world_pose(&target, &target_features);
+        let from = WorldPose::of_features(&source, &source_features);
+        let to = WorldPose::of_features(&target, &target_features);
         for (t, bone) in retargeter.bones.iter().enumerate() {
             let Some(Aim { source_end, .. }) = bone.as_ref().and_then(|b| b.aim.as_ref()) else {
                 continue;
