@@ -35,7 +35,6 @@ from recell_train import data as data_module
 from recell_train import recell
 from recell_train.evaluate import WRISTS, coupling, joint_indices, speeds
 from recell_train.infer import speech_features, write_bvh
-from recell_train.models import FUTURE, HALF, PAST
 from recell_train.reference import SMOOTHING_ORDER, SMOOTHING_WINDOW, Trained, generate, overlap_average
 from recell_train.synth.__main__ import DEFAULT_SKELETON
 from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, Conversation, converse, level_db
@@ -98,11 +97,12 @@ def study_generator(clips: int, draws: int, seed: int, animate_draw: Animate, sk
 @torch.no_grad()
 def teacher_forced(trained: Trained, features: np.ndarray, truth: torch.Tensor) -> np.ndarray:
     """Poses when every step is fed the ground truth's previous latent instead of its own."""
-    padded = torch.from_numpy(np.pad(features, ((PAST, FUTURE), (0, 0))).astype(np.float32))
-    encoded = trained.recell.encoder(padded)
+    recell = trained.recell
+    padded = torch.from_numpy(np.pad(features, ((recell.past, recell.future), (0, 0))).astype(np.float32))
+    encoded = recell.encoder(padded)
     steps = len(features) - 2
-    windows = torch.stack([encoded[t : t + PAST + 1 + FUTURE] for t in range(steps)])
-    centres = trained.recell.centre(windows[:, :HALF], windows[:, PAST:].flip(1))
+    windows = torch.stack([encoded[t : t + recell.window] for t in range(steps)])
+    centres = recell.window_centre(windows)
     previous = torch.cat([torch.zeros(1, truth.shape[1]), truth[:-1]])
     latents = trained.recell.step(centres, previous)
     unit = overlap_average(trained.ae.decode(latents).numpy())

@@ -39,7 +39,7 @@ from torch import nn
 from torch.nn import functional
 
 from recell_train.data import DataError
-from recell_train.models import FUTURE, HALF, PAST, ReCell
+from recell_train.models import ReCell
 from recell_train.recell import RecellError
 from recell_train.reference import SMOOTHING_ORDER, SMOOTHING_WINDOW, Trained, overlap_average
 
@@ -186,8 +186,8 @@ def export_graphs(trained: Trained, out: Path) -> dict:
         "step": _graph_spec(
             "step.onnx",
             [
-                ("past", ["batch", HALF, gates]),
-                ("future_reversed", ["batch", HALF, gates]),
+                ("past", ["batch", trained.recell.past + 1, gates]),
+                ("future_reversed", ["batch", trained.recell.future + 1, gates]),
                 ("previous", ["batch", latent]),
             ],
             [("latent", ["batch", latent])],
@@ -224,7 +224,7 @@ def bundle_json(trained: Trained, name: str, graphs: dict) -> dict:
             "transcript_flag_column": mfcc + text,
             "padding": "frames before the start and after the end of a recording are all zeros",
         },
-        "window": {"past": PAST, "future": FUTURE},
+        "window": {"past": trained.recell.past, "future": trained.recell.future},
         "latent_size": trained.recell.latent,
         "decoding": {"poses_per_latent": 3, "latent_t_covers_frames": [0, 1, 2], "overlap": "mean"},
         "smoothing": {
@@ -257,7 +257,8 @@ def parity(trained: Trained, bundle: Path, features: np.ndarray) -> dict[str, fl
     sessions = {
         n: onnxruntime.InferenceSession(str(bundle / f"{n}.onnx")) for n in ("frame_encoder", "step", "decoder")
     }
-    padded = np.pad(features, ((PAST, FUTURE), (0, 0))).astype(np.float32)
+    past, future = trained.recell.past, trained.recell.future
+    padded = np.pad(features, ((past, future), (0, 0))).astype(np.float32)
     with torch.no_grad():
         torch_encoded = input_projections(trained.recell, trained.recell.encoder(torch.from_numpy(padded))).numpy()
     encoded = sessions["frame_encoder"].run(None, {"frame": padded})[0]
@@ -266,14 +267,16 @@ def parity(trained: Trained, bundle: Path, features: np.ndarray) -> dict[str, fl
     gates = encoded.shape[1] // 2
 
     def step(windows: np.ndarray, previous: np.ndarray) -> np.ndarray:
-        past = windows[None, :HALF, :gates]
-        inputs = {"past": past, "future_reversed": windows[PAST:, gates:][::-1][None].copy()}
+        inputs = {
+            "past": windows[None, : past + 1, :gates],
+            "future_reversed": windows[past:, gates:][::-1][None].copy(),
+        }
         return sessions["step"].run(None, {**inputs, "previous": previous[None]})[0][0]
 
     previous = np.zeros(trained.recell.latent, np.float32)
     free = []
     for t in range(len(features) - 2):
-        window = slice(t, t + PAST + 1 + FUTURE)
+        window = slice(t, t + trained.recell.window)
         torch_previous = reference.latents[t - 1] if t > 0 else np.zeros_like(previous)
         same = step(torch_encoded[window], torch_previous)
         worst_same = max(worst_same, float(np.abs(same - reference.latents[t]).max()))

@@ -1,12 +1,14 @@
 """The two networks: the windowed auto-encoder (paper §3.3) and ReCell
 (paper §3.2, §3.4, as ../shared/reference/reference-notes.md reads them).
 
-ReCell's encoder is a bidirectional GRU whose output at the window centre is
-all that is used. That output depends only on the forward direction over the
-31 frames up to the centre and the backward direction over the 31 frames from
-the end back to it, so the module holds the two directions as two GRUs and
-runs exactly those steps: the same function as the full bidirectional GRU,
-at half the work, and the form the server's step graph takes.
+ReCell's encoder is a bidirectional GRU over a window of `past` frames, the
+centre and `future` frames (30, 1, 30 in the paper), whose output at the
+window centre is all that is used. That output depends only on the forward
+direction over the past + 1 frames up to the centre and the backward
+direction over the future + 1 frames from the end back to it, so the module
+holds the two directions as two GRUs and runs exactly those steps: the same
+function as the full bidirectional GRU, at half the work, and the form the
+server's step graph takes. Fewer future frames, less latency (issue 18).
 """
 
 from __future__ import annotations
@@ -14,9 +16,8 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-PAST = 30  # window frames before the centre
+PAST = 30  # the paper's window frames before the centre
 FUTURE = 30  # and after it
-HALF = PAST + 1  # GRU steps each direction runs: up to and including the centre
 
 
 class WindowedAutoEncoder(nn.Module):
@@ -71,9 +72,21 @@ class FrameEncoder(nn.Module):
 
 
 class ReCell(nn.Module):
-    def __init__(self, feature_width: int, mfcc_mean, mfcc_std, latent: int = 60, hidden: int = 150) -> None:
+    def __init__(
+        self,
+        feature_width: int,
+        mfcc_mean,
+        mfcc_std,
+        latent: int = 60,
+        hidden: int = 150,
+        past: int = PAST,
+        future: int = FUTURE,
+    ) -> None:
         super().__init__()
+        if past < 0 or future < 0:
+            raise ValueError(f"a window of {past} past and {future} future frames: both must be 0 or more")
         self.latent = latent
+        self.past, self.future = past, future
         self.encoder = FrameEncoder(feature_width, torch.as_tensor(mfcc_mean), torch.as_tensor(mfcc_std), hidden)
         self.gru_forward = nn.GRU(hidden, hidden, batch_first=True)
         self.gru_backward = nn.GRU(hidden, hidden, batch_first=True)
@@ -83,8 +96,8 @@ class ReCell(nn.Module):
     def centre(self, past: torch.Tensor, future_reversed: torch.Tensor) -> torch.Tensor:
         """The bidirectional GRU's output at the centre of a window.
 
-        past: (batch, 31, hidden) encodings of frames t-30 .. t;
-        future_reversed: (batch, 31, hidden) encodings of frames t+30 down to t.
+        past: (batch, past + 1, hidden) encodings of frames t - past .. t;
+        future_reversed: (batch, future + 1, hidden) encodings of frames t + future down to t.
         """
         _, forward_state = self.gru_forward(past)
         _, backward_state = self.gru_backward(future_reversed)
@@ -94,10 +107,17 @@ class ReCell(nn.Module):
         """Next latent from the window's centre output and the previous latent."""
         return self.fuse(torch.cat([centre, self.previous_highway(previous)], dim=-1))
 
+    @property
+    def window(self) -> int:
+        """Frames in one window: past, the centre, future."""
+        return self.past + 1 + self.future
+
+    def window_centre(self, windows: torch.Tensor) -> torch.Tensor:
+        """The centre output of whole windows, (batch, window, hidden)."""
+        return self.centre(windows[:, : self.past + 1], windows[:, self.past :].flip(1))
+
     def centres(self, encoded: torch.Tensor, steps: int) -> torch.Tensor:
-        """Centre outputs of `steps` consecutive windows over (batch, steps + 60, hidden)."""
-        windows = encoded.unfold(1, PAST + 1 + FUTURE, 1)  # (batch, steps, hidden, 61)
-        windows = windows.permute(0, 1, 3, 2).reshape(-1, PAST + 1 + FUTURE, encoded.shape[-1])
-        past = windows[:, :HALF]
-        future_reversed = windows[:, PAST:].flip(1)
-        return self.centre(past, future_reversed).reshape(encoded.shape[0], steps, -1)
+        """Centre outputs of `steps` consecutive windows over (batch, steps + window - 1, hidden)."""
+        windows = encoded.unfold(1, self.window, 1)  # (batch, steps, hidden, window)
+        windows = windows.permute(0, 1, 3, 2).reshape(-1, self.window, encoded.shape[-1])
+        return self.window_centre(windows).reshape(encoded.shape[0], steps, -1)

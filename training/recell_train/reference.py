@@ -24,7 +24,7 @@ import torch
 from scipy.signal import savgol_filter
 
 from recell_train.data import DataError, PoseCodec
-from recell_train.models import FUTURE, HALF, PAST, ReCell, WindowedAutoEncoder
+from recell_train.models import FUTURE, PAST, ReCell, WindowedAutoEncoder
 from recell_train.train import WEIGHTS_FORMAT
 
 SMOOTHING_WINDOW, SMOOTHING_ORDER = 9, 3
@@ -50,7 +50,10 @@ class Trained:
         ae = WindowedAutoEncoder(codec.width, latent)
         ae.load_state_dict(weights["ae"])
         mean = np.array(weights["mfcc_mean"], np.float32)
-        recell = ReCell(weights["feature_width"], mean, np.array(weights["mfcc_std"], np.float32), latent)
+        config = weights["config"]
+        # Weights from before the window was a setting have the paper's.
+        window = {"past": config.get("past_frames", PAST), "future": config.get("future_frames", FUTURE)}
+        recell = ReCell(weights["feature_width"], mean, np.array(weights["mfcc_std"], np.float32), latent, **window)
         recell.load_state_dict(weights["recell"])
         ae.eval()
         recell.eval()
@@ -80,13 +83,13 @@ def overlap_average(decoded: np.ndarray) -> np.ndarray:
 def generate(trained: Trained, features: np.ndarray) -> Generation:
     if len(features) < 3:
         raise DataError(f"need at least 3 frames of features, got {len(features)}")
-    padded = torch.from_numpy(np.pad(features, ((PAST, FUTURE), (0, 0))).astype(np.float32))
-    encoded = trained.recell.encoder(padded)
-    previous = torch.zeros(1, trained.recell.latent)
+    recell = trained.recell
+    padded = torch.from_numpy(np.pad(features, ((recell.past, recell.future), (0, 0))).astype(np.float32))
+    encoded = recell.encoder(padded)
+    previous = torch.zeros(1, recell.latent)
     latents = []
     for t in range(len(features) - 2):
-        window = encoded[t : t + PAST + 1 + FUTURE]
-        centre = trained.recell.centre(window[None, :HALF], window[None, PAST:].flip(1))
+        centre = recell.window_centre(encoded[None, t : t + recell.window])
         previous = trained.recell.step(centre, previous)
         latents.append(previous[0])
     latents = torch.stack(latents)

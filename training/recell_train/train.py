@@ -41,6 +41,8 @@ class TrainConfig:
     ae_batch: int = 512
     recell_epochs: int = 30
     recell_batch: int = 128
+    past_frames: int = PAST  # the window's frames before the centre
+    future_frames: int = FUTURE  # and after it: the model's lookahead (latency), 0 for none
     sequence: int = 10  # frames a training sub-sequence rolls out auto-regressively
     stride: int = 5  # frames between sub-sequence starts
     sequences_per_epoch: int = 0  # 0: every sub-sequence each epoch; else a random sample of this many
@@ -53,6 +55,11 @@ class TrainConfig:
     threads: int = 2
     selection_frames: int = 300  # frames of each held-out clip run freely after every epoch
     selection_motion_ratio: float = 0.7  # the kept epoch moves at least this much of the ground truth
+
+    def __post_init__(self) -> None:
+        for name in ("past_frames", "future_frames"):
+            if getattr(self, name) < 0:
+                raise DataError(f"{name} = {getattr(self, name)}: a window's frames are 0 or more")
 
     @classmethod
     def load(cls, path: Path) -> TrainConfig:
@@ -98,7 +105,12 @@ class Run:
         self.feature_width = corpus.mfcc_columns + corpus.text_columns + 1
         self.ae = WindowedAutoEncoder(self.codec.width, config.latent)
         self.recell = ReCell(
-            self.feature_width, self.mfcc_mean.astype(np.float32), self.mfcc_std.astype(np.float32), config.latent
+            self.feature_width,
+            self.mfcc_mean.astype(np.float32),
+            self.mfcc_std.astype(np.float32),
+            config.latent,
+            past=config.past_frames,
+            future=config.future_frames,
         )
         self.ae_optimizer = torch.optim.Adam(self.ae.parameters(), lr=config.learning_rate)
         self.recell_optimizer = torch.optim.Adam(self.recell.parameters(), lr=config.learning_rate)
@@ -237,7 +249,8 @@ class Run:
         for clip in self.corpus.split(split):
             if len(clip.speech) - 2 < length:
                 continue
-            padded = np.pad(model_input(clip, self.corpus.mfcc_columns), ((PAST, FUTURE + 2), (0, 0)))
+            padding = ((self.recell.past, self.recell.future + 2), (0, 0))
+            padded = np.pad(model_input(clip, self.corpus.mfcc_columns), padding)
             features.append(torch.from_numpy(padded))
             latents.append(self.latents(clip))
             count = len(latents[-1])
@@ -246,7 +259,7 @@ class Run:
 
     def batch(self, features, latents, chosen: np.ndarray, drop_text: bool):
         length = self.config.sequence
-        window = length + PAST + FUTURE
+        window = length + self.recell.window - 1
         x = torch.stack([features[c][s : s + window] for c, s in chosen])
         target = torch.stack([latents[c][s : s + length] for c, s in chosen])
         previous = torch.stack([latents[c][s - 1] if s > 0 else torch.zeros(self.config.latent) for c, s in chosen])
@@ -259,7 +272,7 @@ class Run:
     def rollout(self, x, target, previous, training: bool) -> torch.Tensor:
         """Predicted latents of a batch of sub-sequences, fed back step by step."""
         config = self.config
-        steps = x.shape[1] - PAST - FUTURE
+        steps = x.shape[1] - self.recell.window + 1
         zeroing = training and self.epoch < config.zeroing_epochs
         centres = self.recell.centres(self.recell.encoder(x), steps)
         fed = torch.zeros_like(previous) if zeroing else previous
@@ -334,7 +347,7 @@ class Run:
             return None
         self.recell.eval()
         self.ae.eval()
-        x = torch.stack([features[i][: frames + PAST + FUTURE] for i in chosen])
+        x = torch.stack([features[i][: frames + self.recell.window - 1] for i in chosen])
         target = torch.stack([latents[i][:frames] for i in chosen])
         predicted = self.rollout(x, target, torch.zeros(len(chosen), self.config.latent), training=False)
 
@@ -461,7 +474,12 @@ def run_training(args) -> Path:
         name, _, value = assignment.partition("=")
         if name not in {f.name for f in dataclasses.fields(TrainConfig)}:
             raise DataError(f"--set {assignment}: unknown setting {name!r}")
-        config = dataclasses.replace(config, **{name: type(getattr(config, name))(value)})
+        kind = type(getattr(config, name))
+        try:
+            parsed = kind(value)
+        except ValueError as error:
+            raise DataError(f"--set {assignment}: not a valid {kind.__name__} for {name}") from error
+        config = dataclasses.replace(config, **{name: parsed})
     args.out.mkdir(parents=True, exist_ok=True)
     config_path = args.out / "config.json"
     if config_path.is_file() and json.loads(config_path.read_text()) != dataclasses.asdict(config):

@@ -237,3 +237,67 @@ def test_evaluate_on_speech_without_motion(bundle, tmp_path):
         assert result[mode]["coupling_gain"] is None  # both are under 10.5 s
     with pytest.raises(DataError, match="no .wav recordings"):
         evaluate_speech(bundle, tmp_path / "nothing-here")
+
+
+@pytest.fixture(scope="module")
+def low_latency_bundle(run, tmp_path_factory) -> Path:
+    """A model of 12 past frames and no future ones, trained on the same arrays."""
+    out = tmp_path_factory.mktemp("low-latency-run")
+    window = ["past_frames=12", "future_frames=0"]
+    train_main(["--data", str(run / "arrays"), "--out", str(out), "--ae-from", str(run), "--set", *TINY, *window])
+    features = add_transcript_flag(np.load(next((run / "arrays" / "val").glob("*.speech.npy"))))
+    return export(out, tmp_path_factory.mktemp("bundle") / "low-latency", parity_features=features)
+
+
+def test_the_window_is_a_setting_that_the_bundle_and_its_graphs_follow(low_latency_bundle, run):
+    description = json.loads((low_latency_bundle / "bundle.json").read_text())
+    assert description["window"] == {"past": 12, "future": 0}
+    shapes = {s["name"]: s["shape"] for s in description["graphs"]["step"]["inputs"]}
+    assert shapes["past"][1] == 13 and shapes["future_reversed"][1] == 1
+    step = onnxruntime.InferenceSession(str(low_latency_bundle / "step.onnx"))
+    assert [i.shape[1] for i in step.get_inputs()[:2]] == [13, 1]
+    trained = Trained.load(low_latency_bundle / "weights.pt")
+    assert (trained.recell.past, trained.recell.future) == (12, 0)
+    features = add_transcript_flag(np.load(next((run / "arrays" / "trn").glob("*.speech.npy"))))
+    result = parity(trained, low_latency_bundle, features)
+    assert result["same_inputs"] < PARITY_TOLERANCE and result["free_running"] < FREE_RUNNING_TOLERANCE
+
+
+def test_a_model_without_lookahead_does_not_see_the_future(low_latency_bundle, run):
+    """With no future frames, a change in the input at frame t moves no latent before t."""
+    trained = Trained.load(low_latency_bundle / "weights.pt")
+    features = add_transcript_flag(np.load(next((run / "arrays" / "trn").glob("*.speech.npy"))))[:80]
+    changed = features.copy()
+    changed[50:] += 1.0
+    before, after = generate(trained, features).latents, generate(trained, changed).latents
+    assert np.array_equal(before[:50], after[:50])
+    assert not np.allclose(before[50:], after[50:])
+
+
+def test_recell_serves_a_low_latency_bundle_as_pytorch_computes_it(low_latency_bundle, tmp_path):
+    golden = tmp_path / "golden"
+    infer_main(
+        [
+            "--bundle",
+            str(low_latency_bundle),
+            str(SPEECH / "bobby.wav"),
+            "-o",
+            str(tmp_path / "b.bvh"),
+            "--golden",
+            str(golden),
+        ]
+    )
+    expected = np.load(golden / "poses.npy")
+    out = tmp_path / "bobby.jsonl"
+    recell.run("generate", SPEECH / "bobby.wav", "--bundle", low_latency_bundle, "--rotation", "rotvec", "-o", out)
+    poses = [json.loads(line) for line in out.read_text().splitlines()]
+    served = np.array([p["root"] + [v for r in p["rotations"] for v in r] for p in poses])
+    assert served.shape == expected.shape
+    assert np.abs(served - expected).max() < 1e-3
+
+
+def test_a_negative_window_is_refused(run, tmp_path):
+    with pytest.raises(SystemExit, match="future_frames = -1: a window's frames are 0 or more"):
+        train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "future_frames=-1"])
+    with pytest.raises(SystemExit, match="not a valid int for past_frames"):
+        train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "past_frames=many"])
