@@ -128,3 +128,27 @@ fn skeleton_and_pose_channels_must_agree() {
     });
     assert_names(&message, &["pose.channels", "252 names", "249"]);
 }
+
+#[test]
+fn a_window_that_disagrees_with_the_step_graph_is_named() {
+    let message = refusal(|b, _| b["window"]["future"] = json!(5));
+    assert_names(&message, &["graphs.step.inputs", "future_reversed"]);
+}
+
+#[test]
+fn the_smoothing_lookahead_sets_the_latency_and_stays_inside_its_window() {
+    let centred = edited(|_, _| {});
+    let causal = edited(|b, _| b["smoothing"]["lookahead"] = json!(0));
+    let latency = |dir: &tempfile::TempDir| {
+        Model::load(dir.path(), &[1])
+            .unwrap()
+            .bundle
+            .latency_frames()
+    };
+    assert_eq!(latency(&centred) - latency(&causal), 4);
+    let message = refusal(|b, _| b["smoothing"]["lookahead"] = json!(9));
+    assert_names(
+        &message,
+        &["smoothing.lookahead: 9 frames", "window has only 9"],
+    );
+}

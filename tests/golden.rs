@@ -146,7 +146,7 @@ fn same_inputs(case: &Case) {
 fn decode_poses(model: &Model, decoded: &[f32], latents: usize) -> Vec<Vec<f32>> {
     let b = &model.bundle;
     let mut overlap = OverlapAverage::new(b.codec.kept());
-    let mut smoothing = SmoothingStream::new(b.smoothing.window, b.smoothing.order);
+    let mut smoothing = SmoothingStream::new(&b.smoothing);
     let mut smoothed = Vec::new();
     let per_latent = decoded.len() / latents;
     let mut units: Vec<Vec<f32>> = decoded

@@ -80,6 +80,9 @@ pub struct EncodingLayout {
 pub struct Smoothing {
     pub window: usize,
     pub order: usize,
+    /// Frames after the smoothed one that the filter reads: window / 2 for
+    /// the centred filter, 0 for a causal one.
+    pub lookahead: usize,
 }
 
 #[derive(Debug, Clone)]
@@ -164,6 +167,8 @@ struct SmoothingJson {
     window: usize,
     order: usize,
     edges: String,
+    /// Absent in bundles from before it was a choice: the centred filter.
+    lookahead: Option<usize>,
 }
 
 #[derive(Deserialize)]
@@ -207,7 +212,7 @@ impl Bundle {
     /// Frames a pose waits for beyond its own: the future window, plus the
     /// frames the smoothing filter looks ahead.
     pub fn lookahead_frames(&self) -> usize {
-        self.future + self.smoothing.window / 2
+        self.future + self.smoothing.lookahead
     }
 
     /// Frames between a frame's own audio and its pose: the pose of frame t
@@ -384,9 +389,17 @@ impl BundleJson {
                 s.window, s.order
             ));
         }
+        let lookahead = s.lookahead.unwrap_or(s.window / 2);
+        if lookahead >= s.window {
+            return Err(format!(
+                "bundle.json field smoothing.lookahead: {lookahead} frames, but the window has only {}",
+                s.window
+            ));
+        }
         Ok(Smoothing {
             window: s.window,
             order: s.order,
+            lookahead,
         })
     }
 

@@ -4,14 +4,18 @@
 //! - [`OverlapAverage`]: latent t decodes to the poses of frames t, t+1, t+2;
 //!   each frame's pose is the mean of the decodings that cover it (three
 //!   inside the clip, fewer at its ends). Frame t is final once latent t is in.
-//! - [`SmoothingStream`]: a centred Savitzky–Golay filter along time, the ends
-//!   extended with their edge frames (scipy's `mode="nearest"`); frame t is
-//!   final once frame t + window/2 is in, or the stream has ended.
+//! - [`SmoothingStream`]: a Savitzky–Golay filter along time, the ends
+//!   extended with their edge frames (scipy's `mode="nearest"`): centred, or
+//!   reading fewer frames ahead for less latency (`lookahead`, down to a
+//!   causal filter); frame t is final once frame t + lookahead is in, or the
+//!   stream has ended.
 //!
 //! Sums are taken in double precision and each stage's result is rounded to
 //! float32, where numpy and scipy round it in the reference.
 
 use std::collections::VecDeque;
+
+use super::bundle::Smoothing;
 
 /// Streaming mean of the three overlapping decodings of each frame.
 #[derive(Debug, Clone)]
@@ -60,23 +64,27 @@ fn mean(sum: &[f64], count: u32) -> Vec<f32> {
     sum.iter().map(|&s| (s / count as f64) as f32).collect()
 }
 
-/// The centred Savitzky–Golay smoothing weights of a window and polynomial
-/// order: the least-squares polynomial through the window, evaluated at its
-/// centre, as a weighted sum of the window's samples.
-pub fn savitzky_golay_weights(window: usize, order: usize) -> Vec<f64> {
+/// The Savitzky–Golay smoothing weights of a window and polynomial order,
+/// for the sample `lookahead` samples before the window's end: the
+/// least-squares polynomial through the window, evaluated there, as a
+/// weighted sum of the window's samples (`lookahead` = window / 2: the
+/// centred filter; 0: the causal one, evaluated at the newest sample).
+pub fn savitzky_golay_weights(window: usize, order: usize, lookahead: usize) -> Vec<f64> {
     assert!(
-        window % 2 == 1 && order < window,
-        "odd window above the order"
+        window % 2 == 1 && order < window && lookahead < window,
+        "odd window above the order and the lookahead"
     );
-    let half = (window / 2) as f64;
+    let behind = (window - 1 - lookahead) as f64;
     let terms = order + 1;
-    // Normal equations (AᵀA) c = e₀, with A[j][k] = (j - half)^k; the weight
-    // of sample j is then Σ_k c_k (j - half)^k.
+    // Normal equations (AᵀA) c = e₀, with A[j][k] = (j - behind)^k; the
+    // weight of sample j is then Σ_k c_k (j - behind)^k.
     let power = |x: f64, k: usize| x.powi(k as i32);
     let mut system = vec![vec![0.0; terms + 1]; terms];
     for (row, equation) in system.iter_mut().enumerate() {
         for (col, cell) in equation.iter_mut().take(terms).enumerate() {
-            *cell = (0..window).map(|j| power(j as f64 - half, row + col)).sum();
+            *cell = (0..window)
+                .map(|j| power(j as f64 - behind, row + col))
+                .sum();
         }
         equation[terms] = if row == 0 { 1.0 } else { 0.0 };
     }
@@ -84,7 +92,7 @@ pub fn savitzky_golay_weights(window: usize, order: usize) -> Vec<f64> {
     (0..window)
         .map(|j| {
             (0..terms)
-                .map(|k| solution[k] * power(j as f64 - half, k))
+                .map(|k| solution[k] * power(j as f64 - behind, k))
                 .sum()
         })
         .collect()
@@ -119,7 +127,9 @@ fn solve(mut system: Vec<Vec<f64>>) -> Vec<f64> {
 #[derive(Debug, Clone)]
 pub struct SmoothingStream {
     weights: Vec<f64>,
-    /// Frames from max(0, next - half) up to the newest.
+    /// Frames the filter reads after the one it smooths.
+    lookahead: usize,
+    /// Frames from max(0, next - behind) up to the newest.
     recent: VecDeque<Vec<f32>>,
     /// Index of the frame at the front of `recent`.
     first: usize,
@@ -128,29 +138,31 @@ pub struct SmoothingStream {
 }
 
 impl SmoothingStream {
-    pub fn new(window: usize, order: usize) -> Self {
+    pub fn new(smoothing: &Smoothing) -> Self {
         Self {
-            weights: savitzky_golay_weights(window, order),
+            weights: savitzky_golay_weights(smoothing.window, smoothing.order, smoothing.lookahead),
+            lookahead: smoothing.lookahead,
             recent: VecDeque::new(),
             first: 0,
             next: 0,
         }
     }
 
-    fn half(&self) -> usize {
-        self.weights.len() / 2
+    /// Frames the filter reads before the one it smooths.
+    fn behind(&self) -> usize {
+        self.weights.len() - 1 - self.lookahead
     }
 
     /// Frames the filter holds back: a frame is final this many frames later.
     pub fn delay(&self) -> usize {
-        self.half()
+        self.lookahead
     }
 
     /// Adds the next frame; returns the smoothed frame it completes, if any.
     pub fn push(&mut self, frame: Vec<f32>) -> Option<Vec<f32>> {
         self.recent.push_back(frame);
         let received = self.first + self.recent.len();
-        (self.next + self.half() < received).then(|| self.emit(received))
+        (self.next + self.lookahead < received).then(|| self.emit(received))
     }
 
     /// Ends the stream: the remaining frames, the last frame repeated past
@@ -166,10 +178,10 @@ impl SmoothingStream {
 
     /// Smooths frame `next`, indices clamped to 0 .. received - 1.
     fn emit(&mut self, received: usize) -> Vec<f32> {
-        let half = self.half() as isize;
+        let (behind, ahead) = (self.behind() as isize, self.lookahead as isize);
         let width = self.recent[0].len();
         let mut sum = vec![0.0f64; width];
-        for (offset, &weight) in (-half..=half).zip(&self.weights) {
+        for (offset, &weight) in (-behind..=ahead).zip(&self.weights) {
             let index = (self.next as isize + offset).clamp(0, received as isize - 1) as usize;
             let frame = &self.recent[index - self.first];
             for (s, &v) in sum.iter_mut().zip(frame) {
@@ -177,7 +189,7 @@ impl SmoothingStream {
             }
         }
         self.next += 1;
-        while self.first + self.half() < self.next && self.recent.len() > 1 {
+        while self.first + self.behind() < self.next && self.recent.len() > 1 {
             self.recent.pop_front();
             self.first += 1;
         }
@@ -190,9 +202,17 @@ mod tests {
     use super::*;
     use proptest::prelude::*;
 
+    fn smoothing(lookahead: usize) -> Smoothing {
+        Smoothing {
+            window: 9,
+            order: 3,
+            lookahead,
+        }
+    }
+
     #[test]
     fn weights_are_the_textbook_nine_point_cubic() {
-        let weights = savitzky_golay_weights(9, 3);
+        let weights = savitzky_golay_weights(9, 3, 4);
         let textbook = [-21.0, 14.0, 39.0, 54.0, 59.0, 54.0, 39.0, 14.0, -21.0];
         for (w, t) in weights.iter().zip(textbook) {
             assert!((w - t / 231.0).abs() < 1e-12, "{weights:?}");
@@ -200,29 +220,46 @@ mod tests {
     }
 
     #[test]
-    fn polynomials_up_to_the_order_pass_unchanged() {
-        let mut stream = SmoothingStream::new(9, 3);
-        let cubic = |t: f64| (0.5 + 0.1 * t - 0.01 * t * t + 0.001 * t * t * t) as f32;
-        let mut out = Vec::new();
-        for t in 0..40 {
-            out.extend(stream.push(vec![cubic(t as f64)]));
-        }
-        out.extend(stream.finish());
-        assert_eq!(out.len(), 40);
-        // Away from the edges (which are extended flat) the cubic is exact.
-        for (t, frame) in out.iter().enumerate().take(36).skip(4) {
-            assert!((frame[0] - cubic(t as f64)).abs() < 1e-5, "frame {t}");
+    fn polynomials_up_to_the_order_pass_unchanged_whatever_the_lookahead() {
+        for lookahead in 0..=4 {
+            let mut stream = SmoothingStream::new(&smoothing(lookahead));
+            assert_eq!(stream.delay(), lookahead);
+            let cubic = |t: f64| (0.5 + 0.1 * t - 0.01 * t * t + 0.001 * t * t * t) as f32;
+            let mut out = Vec::new();
+            for t in 0..40 {
+                let smoothed = stream.push(vec![cubic(t as f64)]);
+                // Frame t - lookahead is final as frame t comes in.
+                assert_eq!(
+                    smoothed.is_some(),
+                    t >= lookahead,
+                    "lookahead {lookahead}, frame {t}"
+                );
+                out.extend(smoothed);
+            }
+            out.extend(stream.finish());
+            assert_eq!(out.len(), 40);
+            // Away from the edges (which are extended flat) the cubic is exact.
+            let behind = 8 - lookahead;
+            for (t, frame) in out.iter().enumerate().take(40 - lookahead).skip(behind) {
+                let error = (frame[0] - cubic(t as f64)).abs();
+                assert!(
+                    error < 1e-5,
+                    "lookahead {lookahead}, frame {t}: off by {error}"
+                );
+            }
         }
     }
 
-    /// scipy.signal.savgol_filter(x, 9, 3, mode="nearest") by its definition:
-    /// the signal padded with its edge values, then the weights applied.
-    fn whole_signal(x: &[f32]) -> Vec<f32> {
-        let weights = savitzky_golay_weights(9, 3);
+    /// scipy.signal.savgol_filter(x, 9, 3, mode="nearest") by its definition
+    /// (and its one-sided variant): the signal padded with its edge values,
+    /// then the weights applied.
+    fn whole_signal(x: &[f32], lookahead: usize) -> Vec<f32> {
+        let weights = savitzky_golay_weights(9, 3, lookahead);
+        let (behind, ahead) = (8 - lookahead as isize, lookahead as isize);
         let n = x.len() as isize;
         (0..n)
             .map(|t| {
-                let sum: f64 = (-4..=4)
+                let sum: f64 = (-behind..=ahead)
                     .zip(&weights)
                     .map(|(o, w)| w * x[(t + o).clamp(0, n - 1) as usize] as f64)
                     .sum();
@@ -233,14 +270,17 @@ mod tests {
 
     proptest! {
         #[test]
-        fn streaming_equals_the_whole_signal(x in prop::collection::vec(-1.0f32..1.0, 1..40)) {
-            let mut stream = SmoothingStream::new(9, 3);
+        fn streaming_equals_the_whole_signal(
+            x in prop::collection::vec(-1.0f32..1.0, 1..40),
+            lookahead in 0usize..=4,
+        ) {
+            let mut stream = SmoothingStream::new(&smoothing(lookahead));
             let mut out: Vec<f32> = Vec::new();
             for &v in &x {
                 out.extend(stream.push(vec![v]).map(|f| f[0]));
             }
             out.extend(stream.finish().into_iter().map(|f| f[0]));
-            prop_assert_eq!(out, whole_signal(&x));
+            prop_assert_eq!(out, whole_signal(&x, lookahead));
         }
     }
 

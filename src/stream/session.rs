@@ -179,7 +179,7 @@ impl Session {
             step_in_flight: false,
             previous_latent: vec![0.0; bundle.latent_size],
             overlap: OverlapAverage::new(bundle.codec.kept()),
-            smoothing: SmoothingStream::new(bundle.smoothing.window, bundle.smoothing.order),
+            smoothing: SmoothingStream::new(&bundle.smoothing),
             poses: VecDeque::new(),
             emitted: 0,
             warnings: VecDeque::new(),

@@ -28,14 +28,13 @@ from pathlib import Path
 import numpy as np
 import soundfile
 import torch
-from scipy.signal import savgol_filter
 from tqdm import tqdm
 
 from recell_train import data as data_module
 from recell_train import recell
 from recell_train.evaluate import WRISTS, coupling, joint_indices, speeds
 from recell_train.infer import speech_features, write_bvh
-from recell_train.reference import SMOOTHING_ORDER, SMOOTHING_WINDOW, Trained, generate, overlap_average
+from recell_train.reference import Trained, generate, overlap_average, smooth
 from recell_train.synth.__main__ import DEFAULT_SKELETON
 from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, Conversation, converse, level_db
 from recell_train.synth.motion import Skeleton, animate
@@ -106,7 +105,7 @@ def teacher_forced(trained: Trained, features: np.ndarray, truth: torch.Tensor) 
     previous = torch.cat([torch.zeros(1, truth.shape[1]), truth[:-1]])
     latents = trained.recell.step(centres, previous)
     unit = overlap_average(trained.ae.decode(latents).numpy())
-    smoothed = savgol_filter(unit, SMOOTHING_WINDOW, SMOOTHING_ORDER, axis=0, mode="nearest")
+    smoothed = smooth(unit, trained.smoothing_lookahead)
     return trained.codec.decode(smoothed)
 
 

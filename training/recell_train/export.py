@@ -231,6 +231,7 @@ def bundle_json(trained: Trained, name: str, graphs: dict) -> dict:
             "method": "savitzky_golay",
             "window": SMOOTHING_WINDOW,
             "order": SMOOTHING_ORDER,
+            "lookahead": trained.smoothing_lookahead,
             "edges": "nearest",
         },
         "skeleton": dataset["skeleton"],

@@ -21,13 +21,14 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from scipy.signal import savgol_filter
+from scipy.signal import savgol_coeffs
 
 from recell_train.data import DataError, PoseCodec
 from recell_train.models import FUTURE, PAST, ReCell, WindowedAutoEncoder
 from recell_train.train import WEIGHTS_FORMAT
 
 SMOOTHING_WINDOW, SMOOTHING_ORDER = 9, 3
+CENTRED = SMOOTHING_WINDOW // 2  # the smoothing's lookahead when it is centred
 
 
 @dataclass
@@ -59,6 +60,12 @@ class Trained:
         recell.eval()
         return cls(ae, recell, codec, weights)
 
+    @property
+    def smoothing_lookahead(self) -> int:
+        """Frames the smoothing reads ahead of the frame it smooths (runs from before it was a
+        setting used the centred filter)."""
+        return self.weights["config"].get("smoothing_lookahead", CENTRED)
+
 
 @dataclass
 class Generation:
@@ -66,6 +73,17 @@ class Generation:
     latents: np.ndarray  # (N - 2, latent)
     unit_poses: np.ndarray  # (N, kept) overlap-averaged, before smoothing
     poses: np.ndarray  # (N, pose features) final
+
+
+def smooth(unit: np.ndarray, lookahead: int = CENTRED) -> np.ndarray:
+    """The Savitzky-Golay (9, 3) filter along time, each frame the cubic through the 9 frames from
+    8 - lookahead before it to lookahead after it, evaluated at it (lookahead 4: centred, scipy's
+    savgol_filter; 0: causal); the ends extended with their edge frames (mode="nearest")."""
+    behind = SMOOTHING_WINDOW - 1 - lookahead
+    weights = savgol_coeffs(SMOOTHING_WINDOW, SMOOTHING_ORDER, pos=behind, use="dot")
+    padded = np.pad(unit.astype(np.float64), ((behind, lookahead), (0, 0)), mode="edge")
+    smoothed = sum(weight * padded[j : j + len(unit)] for j, weight in enumerate(weights))
+    return smoothed.astype(np.float32)
 
 
 def overlap_average(decoded: np.ndarray) -> np.ndarray:
@@ -94,5 +112,5 @@ def generate(trained: Trained, features: np.ndarray) -> Generation:
         latents.append(previous[0])
     latents = torch.stack(latents)
     unit = overlap_average(trained.ae.decode(latents).numpy())
-    smoothed = savgol_filter(unit, SMOOTHING_WINDOW, SMOOTHING_ORDER, axis=0, mode="nearest")
+    smoothed = smooth(unit, trained.smoothing_lookahead)
     return Generation(features, latents.numpy(), unit, trained.codec.decode(smoothed))

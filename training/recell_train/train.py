@@ -43,6 +43,9 @@ class TrainConfig:
     recell_batch: int = 128
     past_frames: int = PAST  # the window's frames before the centre
     future_frames: int = FUTURE  # and after it: the model's lookahead (latency), 0 for none
+    # Frames the Savitzky-Golay (9, 3) smoothing of the poses reads ahead: 4 centred, down to 0
+    # (causal). Not trained: the bundle's post-processing, kept with the run that chose it.
+    smoothing_lookahead: int = 4
     sequence: int = 10  # frames a training sub-sequence rolls out auto-regressively
     stride: int = 5  # frames between sub-sequence starts
     sequences_per_epoch: int = 0  # 0: every sub-sequence each epoch; else a random sample of this many
@@ -60,6 +63,8 @@ class TrainConfig:
         for name in ("past_frames", "future_frames"):
             if getattr(self, name) < 0:
                 raise DataError(f"{name} = {getattr(self, name)}: a window's frames are 0 or more")
+        if not 0 <= self.smoothing_lookahead <= 8:
+            raise DataError(f"smoothing_lookahead = {self.smoothing_lookahead}: the 9-frame filter reads 0 to 8 ahead")
 
     @classmethod
     def load(cls, path: Path) -> TrainConfig:

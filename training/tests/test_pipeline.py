@@ -241,9 +241,9 @@ def test_evaluate_on_speech_without_motion(bundle, tmp_path):
 
 @pytest.fixture(scope="module")
 def low_latency_bundle(run, tmp_path_factory) -> Path:
-    """A model of 12 past frames and no future ones, trained on the same arrays."""
+    """A model of 12 past frames and no future ones, with causal smoothing, trained on the same arrays."""
     out = tmp_path_factory.mktemp("low-latency-run")
-    window = ["past_frames=12", "future_frames=0"]
+    window = ["past_frames=12", "future_frames=0", "smoothing_lookahead=0"]
     train_main(["--data", str(run / "arrays"), "--out", str(out), "--ae-from", str(run), "--set", *TINY, *window])
     features = add_transcript_flag(np.load(next((run / "arrays" / "val").glob("*.speech.npy"))))
     return export(out, tmp_path_factory.mktemp("bundle") / "low-latency", parity_features=features)
@@ -252,6 +252,7 @@ def low_latency_bundle(run, tmp_path_factory) -> Path:
 def test_the_window_is_a_setting_that_the_bundle_and_its_graphs_follow(low_latency_bundle, run):
     description = json.loads((low_latency_bundle / "bundle.json").read_text())
     assert description["window"] == {"past": 12, "future": 0}
+    assert description["smoothing"]["lookahead"] == 0
     shapes = {s["name"]: s["shape"] for s in description["graphs"]["step"]["inputs"]}
     assert shapes["past"][1] == 13 and shapes["future_reversed"][1] == 1
     step = onnxruntime.InferenceSession(str(low_latency_bundle / "step.onnx"))
@@ -264,14 +265,17 @@ def test_the_window_is_a_setting_that_the_bundle_and_its_graphs_follow(low_laten
 
 
 def test_a_model_without_lookahead_does_not_see_the_future(low_latency_bundle, run):
-    """With no future frames, a change in the input at frame t moves no latent before t."""
+    """With no future frames and causal smoothing, a change in the input at frame t moves no latent
+    and no pose before t."""
     trained = Trained.load(low_latency_bundle / "weights.pt")
     features = add_transcript_flag(np.load(next((run / "arrays" / "trn").glob("*.speech.npy"))))[:80]
     changed = features.copy()
     changed[50:] += 1.0
-    before, after = generate(trained, features).latents, generate(trained, changed).latents
-    assert np.array_equal(before[:50], after[:50])
-    assert not np.allclose(before[50:], after[50:])
+    before, after = generate(trained, features), generate(trained, changed)
+    assert np.array_equal(before.latents[:50], after.latents[:50])
+    assert not np.allclose(before.latents[50:], after.latents[50:])
+    assert np.array_equal(before.poses[:50], after.poses[:50])
+    assert not np.allclose(before.poses[50:], after.poses[50:])
 
 
 def test_recell_serves_a_low_latency_bundle_as_pytorch_computes_it(low_latency_bundle, tmp_path):
@@ -299,5 +303,7 @@ def test_recell_serves_a_low_latency_bundle_as_pytorch_computes_it(low_latency_b
 def test_a_negative_window_is_refused(run, tmp_path):
     with pytest.raises(SystemExit, match="future_frames = -1: a window's frames are 0 or more"):
         train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "future_frames=-1"])
+    with pytest.raises(SystemExit, match="smoothing_lookahead = 9: the 9-frame filter reads 0 to 8 ahead"):
+        train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "smoothing_lookahead=9"])
     with pytest.raises(SystemExit, match="not a valid int for past_frames"):
         train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "past_frames=many"])
