@@ -685,6 +685,11 @@ async fn http_endpoints() {
     let model: Value = serde_json::from_str(&body).unwrap();
     assert_eq!(model["name"], "default");
     assert_eq!(model["latency_frames"], 34);
+    assert_eq!(model["window"], json!({"past": 30, "future": 30}));
+    assert_eq!(
+        model["smoothing"],
+        json!({"window": 9, "order": 3, "lookahead": 4})
+    );
     assert_eq!(model["skeleton"]["joints"].as_array().unwrap().len(), 83);
     let bundle: Value =
         serde_json::from_str(&std::fs::read_to_string("models/default/bundle.json").unwrap())

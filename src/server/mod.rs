@@ -95,6 +95,11 @@ impl ModelInfo {
             "fps": bundle.fps,
             "latency_frames": bundle.latency_frames(),
             "window": {"past": bundle.past, "future": bundle.future},
+            "smoothing": {
+                "window": bundle.smoothing.window,
+                "order": bundle.smoothing.order,
+                "lookahead": bundle.smoothing.lookahead,
+            },
             "model_sample_rate": bundle.audio.sample_rate,
             "vocabulary": bundle.vocabulary.symbols(),
             "rotation_formats": RotationFormat::ALL.map(RotationFormat::name),
