@@ -253,7 +253,7 @@ impl SkeletonJson {
                 .collect::<Result<_, _>>()?;
             let rest_rotation = match j.rest_rotation {
                 None => DQuat::IDENTITY,
-                Some(q) => rest_rotation(q).ok_or_else(|| {
+                Some(q) => unit_quaternion(q).ok_or_else(|| {
                     format!(
                         "joint '{}': rest_rotation {q:?} is not a rotation (a quaternion x, y, z, w of non-zero length)",
                         j.name
@@ -275,7 +275,7 @@ impl SkeletonJson {
 
 /// The unit quaternion of x, y, z, w, if they are finite and not all zero;
 /// one already of unit length is kept as it is, so that it round-trips.
-fn rest_rotation([x, y, z, w]: [f64; 4]) -> Option<DQuat> {
+fn unit_quaternion([x, y, z, w]: [f64; 4]) -> Option<DQuat> {
     let q = DQuat::from_xyzw(x, y, z, w);
     if !q.is_finite() || q.length() <= 1e-6 {
         return None;
