@@ -34,7 +34,7 @@ from recell_train import data as data_module
 from recell_train import recell
 from recell_train.evaluate import WRISTS, coupling, joint_indices, speeds
 from recell_train.infer import speech_features, write_bvh
-from recell_train.reference import Trained, generate, overlap_average, smooth
+from recell_train.reference import Trained, generate, overlap_average
 from recell_train.synth.__main__ import DEFAULT_SKELETON
 from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, Conversation, converse, level_db
 from recell_train.synth.motion import Skeleton, animate
@@ -105,7 +105,7 @@ def teacher_forced(trained: Trained, features: np.ndarray, truth: torch.Tensor) 
     previous = torch.cat([torch.zeros(1, truth.shape[1]), truth[:-1]])
     latents = trained.recell.step(centres, previous)
     unit = overlap_average(trained.ae.decode(latents).numpy())
-    smoothed = smooth(unit, trained.smoothing_lookahead)
+    smoothed = trained.smoothing.apply(unit)
     return trained.codec.decode(smoothed)
 
 

@@ -41,7 +41,7 @@ from torch.nn import functional
 from recell_train.data import DataError
 from recell_train.models import ReCell
 from recell_train.recell import RecellError
-from recell_train.reference import SMOOTHING_ORDER, SMOOTHING_WINDOW, Trained, overlap_average
+from recell_train.reference import Trained, overlap_average
 
 BUNDLE_FORMAT_VERSION = 1
 OPSET = 18  # the oldest opset the torch.export-based exporter writes
@@ -229,9 +229,9 @@ def bundle_json(trained: Trained, name: str, graphs: dict) -> dict:
         "decoding": {"poses_per_latent": 3, "latent_t_covers_frames": [0, 1, 2], "overlap": "mean"},
         "smoothing": {
             "method": "savitzky_golay",
-            "window": SMOOTHING_WINDOW,
-            "order": SMOOTHING_ORDER,
-            "lookahead": trained.smoothing_lookahead,
+            "window": trained.smoothing.window,
+            "order": trained.smoothing.order,
+            "lookahead": trained.smoothing.lookahead,
             "edges": "nearest",
         },
         "skeleton": dataset["skeleton"],

@@ -27,9 +27,6 @@ from recell_train.data import DataError, PoseCodec
 from recell_train.models import FUTURE, PAST, ReCell, WindowedAutoEncoder
 from recell_train.train import WEIGHTS_FORMAT
 
-SMOOTHING_WINDOW, SMOOTHING_ORDER = 9, 3
-CENTRED = SMOOTHING_WINDOW // 2  # the smoothing's lookahead when it is centred
-
 
 @dataclass
 class Trained:
@@ -61,10 +58,12 @@ class Trained:
         return cls(ae, recell, codec, weights)
 
     @property
-    def smoothing_lookahead(self) -> int:
-        """Frames the smoothing reads ahead of the frame it smooths (runs from before it was a
-        setting used the centred filter)."""
-        return self.weights["config"].get("smoothing_lookahead", CENTRED)
+    def smoothing(self) -> Smoothing:
+        """The run's smoothing (runs from before it was a setting used the centred (9, 3) filter)."""
+        config = self.weights["config"]
+        window = config.get("smoothing_window", 9)
+        order = config.get("smoothing_order", 3)
+        return Smoothing(window, order, config.get("smoothing_lookahead", window // 2))
 
 
 @dataclass
@@ -75,15 +74,23 @@ class Generation:
     poses: np.ndarray  # (N, pose features) final
 
 
-def smooth(unit: np.ndarray, lookahead: int = CENTRED) -> np.ndarray:
-    """The Savitzky-Golay (9, 3) filter along time, each frame the cubic through the 9 frames from
-    8 - lookahead before it to lookahead after it, evaluated at it (lookahead 4: centred, scipy's
-    savgol_filter; 0: causal); the ends extended with their edge frames (mode="nearest")."""
-    behind = SMOOTHING_WINDOW - 1 - lookahead
-    weights = savgol_coeffs(SMOOTHING_WINDOW, SMOOTHING_ORDER, pos=behind, use="dot")
-    padded = np.pad(unit.astype(np.float64), ((behind, lookahead), (0, 0)), mode="edge")
-    smoothed = sum(weight * padded[j : j + len(unit)] for j, weight in enumerate(weights))
-    return smoothed.astype(np.float32)
+@dataclass(frozen=True)
+class Smoothing:
+    """A Savitzky-Golay filter along time: each frame the polynomial of `order` fitted to the
+    `window` frames from window - 1 - lookahead before it to `lookahead` after it, evaluated at it
+    (lookahead window // 2: centred, scipy's savgol_filter; 0: causal); the ends extended with their
+    edge frames (mode="nearest")."""
+
+    window: int = 9
+    order: int = 3
+    lookahead: int = 4
+
+    def apply(self, unit: np.ndarray) -> np.ndarray:
+        behind = self.window - 1 - self.lookahead
+        weights = savgol_coeffs(self.window, self.order, pos=behind, use="dot")
+        padded = np.pad(unit.astype(np.float64), ((behind, self.lookahead), (0, 0)), mode="edge")
+        smoothed = sum(weight * padded[j : j + len(unit)] for j, weight in enumerate(weights))
+        return smoothed.astype(np.float32)
 
 
 def overlap_average(decoded: np.ndarray) -> np.ndarray:
@@ -112,5 +119,5 @@ def generate(trained: Trained, features: np.ndarray) -> Generation:
         latents.append(previous[0])
     latents = torch.stack(latents)
     unit = overlap_average(trained.ae.decode(latents).numpy())
-    smoothed = smooth(unit, trained.smoothing_lookahead)
+    smoothed = trained.smoothing.apply(unit)
     return Generation(features, latents.numpy(), unit, trained.codec.decode(smoothed))

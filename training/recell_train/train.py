@@ -43,8 +43,11 @@ class TrainConfig:
     recell_batch: int = 128
     past_frames: int = PAST  # the window's frames before the centre
     future_frames: int = FUTURE  # and after it: the model's lookahead (latency), 0 for none
-    # Frames the Savitzky-Golay (9, 3) smoothing of the poses reads ahead: 4 centred, down to 0
-    # (causal). Not trained: the bundle's post-processing, kept with the run that chose it.
+    # The Savitzky-Golay smoothing of the poses: its window, polynomial order and the frames it
+    # reads ahead (window // 2 centred, down to 0: causal). Not trained: the bundle's
+    # post-processing, kept with the run that chose it.
+    smoothing_window: int = 9
+    smoothing_order: int = 3
     smoothing_lookahead: int = 4
     sequence: int = 10  # frames a training sub-sequence rolls out auto-regressively
     stride: int = 5  # frames between sub-sequence starts
@@ -63,8 +66,15 @@ class TrainConfig:
         for name in ("past_frames", "future_frames"):
             if getattr(self, name) < 0:
                 raise DataError(f"{name} = {getattr(self, name)}: a window's frames are 0 or more")
-        if not 0 <= self.smoothing_lookahead <= 8:
-            raise DataError(f"smoothing_lookahead = {self.smoothing_lookahead}: the 9-frame filter reads 0 to 8 ahead")
+        window, order, lookahead = self.smoothing_window, self.smoothing_order, self.smoothing_lookahead
+        if window % 2 == 0 or not 0 <= order < window:
+            raise DataError(
+                f"smoothing_window = {window}, smoothing_order = {order}: the window is odd, above the order"
+            )
+        if not 0 <= lookahead < window:
+            raise DataError(
+                f"smoothing_lookahead = {lookahead}: the {window}-frame filter reads 0 to {window - 1} ahead"
+            )
 
     @classmethod
     def load(cls, path: Path) -> TrainConfig:

@@ -241,9 +241,10 @@ def test_evaluate_on_speech_without_motion(bundle, tmp_path):
 
 @pytest.fixture(scope="module")
 def low_latency_bundle(run, tmp_path_factory) -> Path:
-    """A model of 12 past frames and no future ones, with causal smoothing, trained on the same arrays."""
+    """A model of 12 past frames and no future ones, with causal first-order smoothing, trained on the
+    same arrays."""
     out = tmp_path_factory.mktemp("low-latency-run")
-    window = ["past_frames=12", "future_frames=0", "smoothing_lookahead=0"]
+    window = ["past_frames=12", "future_frames=0", "smoothing_lookahead=0", "smoothing_order=1"]
     train_main(["--data", str(run / "arrays"), "--out", str(out), "--ae-from", str(run), "--set", *TINY, *window])
     features = add_transcript_flag(np.load(next((run / "arrays" / "val").glob("*.speech.npy"))))
     return export(out, tmp_path_factory.mktemp("bundle") / "low-latency", parity_features=features)
@@ -252,7 +253,8 @@ def low_latency_bundle(run, tmp_path_factory) -> Path:
 def test_the_window_is_a_setting_that_the_bundle_and_its_graphs_follow(low_latency_bundle, run):
     description = json.loads((low_latency_bundle / "bundle.json").read_text())
     assert description["window"] == {"past": 12, "future": 0}
-    assert description["smoothing"]["lookahead"] == 0
+    smoothing = description["smoothing"]
+    assert (smoothing["window"], smoothing["order"], smoothing["lookahead"]) == (9, 1, 0)
     shapes = {s["name"]: s["shape"] for s in description["graphs"]["step"]["inputs"]}
     assert shapes["past"][1] == 13 and shapes["future_reversed"][1] == 1
     step = onnxruntime.InferenceSession(str(low_latency_bundle / "step.onnx"))
@@ -305,5 +307,7 @@ def test_a_negative_window_is_refused(run, tmp_path):
         train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "future_frames=-1"])
     with pytest.raises(SystemExit, match="smoothing_lookahead = 9: the 9-frame filter reads 0 to 8 ahead"):
         train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "smoothing_lookahead=9"])
+    with pytest.raises(SystemExit, match="smoothing_window = 8, smoothing_order = 3: the window is odd, above"):
+        train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "smoothing_window=8"])
     with pytest.raises(SystemExit, match="not a valid int for past_frames"):
         train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "past_frames=many"])
