@@ -16,9 +16,10 @@ RUN cargo build --release --locked \
     && strip target/release/recell
 
 FROM debian:bookworm-slim
-# The binary finds models/default and web/ beside itself.
+# The binary finds models/ (the bundles it serves, the rigs) and web/ beside itself.
 COPY --from=build /src/target/release/recell /opt/recell/recell
 COPY --from=build /src/models/default /opt/recell/models/default
+COPY --from=build /src/models/low-latency /opt/recell/models/low-latency
 COPY --from=build /src/models/rigs /opt/recell/models/rigs
 COPY --from=build /src/web /opt/recell/web
 RUN useradd --system --uid 10001 --no-create-home --shell /usr/sbin/nologin recell

@@ -191,6 +191,7 @@ impl Engine {
             id,
             commands,
             latency_frames: self.model.bundle.latency_frames(),
+            fps: self.model.bundle.fps,
         })
     }
 }
@@ -213,6 +214,7 @@ pub struct SessionHandle {
     id: u64,
     commands: Sender<Command>,
     latency_frames: usize,
+    fps: f64,
 }
 
 impl SessionHandle {
@@ -223,6 +225,11 @@ impl SessionHandle {
     /// See `Session::latency_frames`.
     pub fn latency_frames(&self) -> usize {
         self.latency_frames
+    }
+
+    /// Poses per second.
+    pub fn fps(&self) -> f64 {
+        self.fps
     }
 
     /// Mono samples at the session's rate.

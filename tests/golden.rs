@@ -1,6 +1,7 @@
 //! The Rust streaming core against the PyTorch reference inference: golden
-//! files written by `python -m recell_train.infer --golden` with the default
-//! bundle (tests/data/golden/default/<case>/{features,latents,poses}.npy).
+//! files written by `python -m recell_train.infer --golden` with each shipped
+//! bundle (tests/data/golden/<bundle>/<case>/{features,latents,poses}.npy),
+//! whose windows and smoothing differ.
 //!
 //! Two comparisons, because the model is auto-regressive:
 //! - on PyTorch's own inputs (its features, and its previous latent at each
@@ -45,15 +46,20 @@ const BOBBY: Case = Case {
     words: None,
 };
 
-fn model() -> Arc<Model> {
-    static MODEL: OnceLock<Arc<Model>> = OnceLock::new();
-    MODEL
-        .get_or_init(|| Arc::new(Model::load(Path::new("models/default"), &[1, 8]).unwrap()))
-        .clone()
+/// The shipped bundles, by their folder in models/.
+const BUNDLES: [&str; 2] = ["default", "low-latency"];
+
+fn model(bundle: &str) -> Arc<Model> {
+    static MODELS: OnceLock<Vec<Arc<Model>>> = OnceLock::new();
+    let models = MODELS.get_or_init(|| {
+        let load = |name: &str| Model::load(&Path::new("models").join(name), &[1, 8]).unwrap();
+        BUNDLES.iter().map(|name| Arc::new(load(name))).collect()
+    });
+    models[BUNDLES.iter().position(|b| *b == bundle).unwrap()].clone()
 }
 
-fn golden(case: &Case, name: &str) -> Matrix {
-    let dir = Path::new("tests/data/golden/default").join(case.name);
+fn golden(bundle: &str, case: &Case, name: &str) -> Matrix {
+    let dir = Path::new("tests/data/golden").join(bundle).join(case.name);
     Matrix::read_npy(&dir.join(format!("{name}.npy"))).unwrap()
 }
 
@@ -67,8 +73,8 @@ fn largest_difference(a: &[f32], b: &[f32]) -> f32 {
 
 /// Rust's features of the recording, with the transcript flag column, are
 /// PyTorch's input exactly.
-fn features_match(case: &Case) {
-    let model = model();
+fn features_match(name: &str, case: &Case) {
+    let model = model(name);
     let bundle = &model.bundle;
     let pcm = read_wav(Path::new(case.audio)).unwrap();
     let words = case.words.map(|w| read_transcript(Path::new(w)).unwrap());
@@ -76,7 +82,7 @@ fn features_match(case: &Case) {
         .unwrap()
         .compute(&pcm, words.as_deref().unwrap_or(&[]))
         .unwrap();
-    let expected = golden(case, "features");
+    let expected = golden(name, case, "features");
     assert_eq!(features.rows(), expected.rows());
     for row in 0..features.rows() {
         let flag = expected.row(row)[bundle.input.transcript_flag];
@@ -89,11 +95,11 @@ fn features_match(case: &Case) {
     }
 }
 
-fn same_inputs(case: &Case) {
-    let model = model();
+fn same_inputs(bundle: &str, case: &Case) {
+    let model = model(bundle);
     let b = &model.bundle;
-    let features = golden(case, "features");
-    let latents = golden(case, "latents");
+    let features = golden(bundle, case, "features");
+    let latents = golden(bundle, case, "latents");
     let mut inference = model.inference().unwrap();
     let frames = features.rows();
     let width = features.cols();
@@ -130,12 +136,12 @@ fn same_inputs(case: &Case) {
         .decode(latents.as_slice(), latents.rows(), &mut decoded)
         .unwrap();
     let poses = decode_poses(&model, &decoded, latents.rows());
-    let expected = golden(case, "poses");
+    let expected = golden(bundle, case, "poses");
     let worst_pose = (0..expected.rows())
         .map(|f| largest_difference(&poses[f], expected.row(f)))
         .fold(0.0, f32::max);
     println!(
-        "{}: on PyTorch's inputs, latents within {worst_latent:.2e}, poses within {worst_pose:.2e}",
+        "{bundle} {}: on PyTorch's inputs, latents within {worst_latent:.2e}, poses within {worst_pose:.2e}",
         case.name
     );
     assert!(worst_latent < SAME_INPUTS_TOLERANCE && worst_pose < SAME_INPUTS_TOLERANCE);
@@ -169,18 +175,18 @@ fn decode_poses(model: &Model, decoded: &[f32], latents: usize) -> Vec<Vec<f32>>
         .collect()
 }
 
-fn free_running(case: &Case) {
+fn free_running(bundle: &str, case: &Case) {
     let pcm = read_wav(Path::new(case.audio)).unwrap();
     let words = case.words.map(|w| read_transcript(Path::new(w)).unwrap());
     let generation = generate(
-        &model(),
+        &model(bundle),
         &pcm,
         words.as_deref(),
         RotationFormat::Rotvec,
         None,
     )
     .unwrap();
-    let expected = golden(case, "poses");
+    let expected = golden(bundle, case, "poses");
     assert_eq!(
         generation.poses.len(),
         expected.rows(),
@@ -196,26 +202,36 @@ fn free_running(case: &Case) {
         }
     }
     println!(
-        "{}: running freely, poses within {:.2e} (largest at frame {})",
+        "{bundle} {}: running freely, poses within {:.2e} (largest at frame {})",
         case.name, worst.0, worst.1
     );
-    assert!(worst.0 < FREE_RUNNING_TOLERANCE, "{}: {worst:?}", case.name);
+    assert!(
+        worst.0 < FREE_RUNNING_TOLERANCE,
+        "{bundle} {}: {worst:?}",
+        case.name
+    );
+}
+
+/// Runs `check` for every bundle and case.
+fn for_every_bundle_and_case(check: fn(&str, &Case)) {
+    for bundle in BUNDLES {
+        for case in [&MARY, &BOBBY] {
+            check(bundle, case);
+        }
+    }
 }
 
 #[test]
 fn features_are_pytorchs_input() {
-    features_match(&MARY);
-    features_match(&BOBBY);
+    for_every_bundle_and_case(features_match);
 }
 
 #[test]
 fn graphs_and_decoding_match_pytorch_on_its_own_inputs() {
-    same_inputs(&MARY);
-    same_inputs(&BOBBY);
+    for_every_bundle_and_case(same_inputs);
 }
 
 #[test]
 fn whole_clips_match_pytorch_running_freely() {
-    free_running(&MARY);
-    free_running(&BOBBY);
+    for_every_bundle_and_case(free_running);
 }

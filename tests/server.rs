@@ -836,6 +836,7 @@ async fn the_load_generator_accounts_for_every_frame_of_every_session() {
             chunk: Duration::from_millis(20),
             pose_format,
             target,
+            model: None,
         };
         let progress = Arc::new(recell::client::load::Progress::default());
         let report = recell::client::load::run(&plan, progress.clone()).await;

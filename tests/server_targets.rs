@@ -11,7 +11,7 @@ use std::sync::{Arc, OnceLock};
 
 use serde_json::{Value, json};
 
-use client::{Client, Closed, TestServer, http_get, wav_bytes};
+use client::{Client, Closed, TestServer, http_get, stream_wav, wav_bytes};
 use recell::model::Model;
 use recell::motion::load_skeleton;
 use recell::motion::retarget::{JointMap, Retargeter};
@@ -61,17 +61,6 @@ fn offline(retargeter: Retargeter) -> Vec<recell::stream::Pose> {
     .poses
 }
 
-/// Streams bobby.wav in 20 ms chunks after `start`; returns `ready` and
-/// what followed.
-async fn stream(server: &TestServer, start: Value) -> (Value, client::Transcript) {
-    let (mut client, ready) = Client::open(&server.url(), start).await;
-    for chunk in wav_bytes(BOBBY).chunks(1920) {
-        client.send_audio(chunk).await;
-    }
-    client.send_json(json!({"type": "end"})).await;
-    (ready, client.until_closed().await)
-}
-
 fn joint_names(skeleton: &Value) -> Vec<String> {
     skeleton["joints"]
         .as_array()
@@ -84,7 +73,7 @@ fn joint_names(skeleton: &Value) -> Vec<String> {
 #[tokio::test]
 async fn a_named_target_streams_exactly_what_generate_writes() {
     let server = server(&[]).await;
-    let (ready, transcript) = stream(&server, start(json!("unity"), "json")).await;
+    let (ready, transcript) = stream_wav(&server, BOBBY, start(json!("unity"), "json")).await;
     assert_eq!(ready["target"], "unity");
     let rig = load_skeleton(Path::new(UNITY_APOSE)).unwrap();
     assert_eq!(joint_names(&ready["skeleton"]), joint_names(&rig.to_json()));
@@ -111,7 +100,7 @@ async fn a_skeleton_sent_in_start_with_its_own_map_gets_binary_poses_on_it() {
     let map = json!({"b_root": "mixamorig:Hips", "b_spine3": "mixamorig:Spine2",
                      "b_l_arm": "mixamorig:LeftArm", "b_l_forearm": "mixamorig:LeftForeArm"});
     let target = json!({"skeleton": rig.to_json(), "map": map});
-    let (ready, transcript) = stream(&server, start(target, "binary")).await;
+    let (ready, transcript) = stream_wav(&server, BOBBY, start(target, "binary")).await;
     assert_eq!(ready["target"], "inline");
     assert_eq!(ready["skeleton"], rig.to_json());
     let source = &model().bundle.skeleton;
@@ -132,8 +121,12 @@ async fn a_skeleton_sent_in_start_with_its_own_map_gets_binary_poses_on_it() {
 async fn a_gltf_rig_sent_inline_keeps_its_rest_rotations_on_the_wire() {
     let server = server(&[]).await;
     let rig = load_skeleton(Path::new(MIXAMO_GLB)).unwrap();
-    let (ready, transcript) =
-        stream(&server, start(json!({"skeleton": rig.to_json()}), "json")).await;
+    let (ready, transcript) = stream_wav(
+        &server,
+        BOBBY,
+        start(json!({"skeleton": rig.to_json()}), "json"),
+    )
+    .await;
     assert_eq!(ready["skeleton"], rig.to_json());
     let shoulder = ready["skeleton"]["joints"]
         .as_array()
@@ -242,9 +235,14 @@ fn a_bad_target_flag_stops_the_server_before_it_serves() {
     let runtime = tokio::runtime::Runtime::new().unwrap();
     let error = runtime.block_on(async {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
-        recell::server::run(config, model(), listener, std::future::pending())
-            .await
-            .unwrap_err()
+        recell::server::run(
+            config,
+            vec![model().into()],
+            listener,
+            std::future::pending(),
+        )
+        .await
+        .unwrap_err()
     });
     let message = format!("{error:#}");
     assert!(

@@ -1,7 +1,10 @@
-//! Streaming equals offline: a session fed in random chunks, at several
-//! sample rates, with its words arriving in random order, and sessions
-//! batched together (joining and leaving at different times), each give
-//! exactly the poses of offline generation of the same input.
+//! Streaming equals offline, for every window size shipped (the default
+//! model's 30 future frames and the low-latency model's few): a session fed
+//! in random chunks, at several sample rates, with its words arriving in
+//! random order, and sessions batched together (joining and leaving at
+//! different times), each give exactly the poses of offline generation of
+//! the same input; and each pose leaves exactly when the audio its latency
+//! names is in, not one sample earlier.
 
 use std::path::Path;
 use std::sync::{Arc, OnceLock};
@@ -12,11 +15,19 @@ use recell::model::Model;
 use recell::stream::{Batcher, Pose, RotationFormat, Session, SessionOptions, generate};
 use recell::text::{WordSpan, read_transcript};
 
-fn model() -> Arc<Model> {
-    static MODEL: OnceLock<Arc<Model>> = OnceLock::new();
-    MODEL
-        .get_or_init(|| Arc::new(Model::load(Path::new("models/default"), &[1, 2, 4, 8]).unwrap()))
-        .clone()
+/// The shipped bundles, whose windows differ.
+const BUNDLES: [&str; 2] = ["models/default", "models/low-latency"];
+
+fn model(bundle: &str) -> Arc<Model> {
+    static MODELS: OnceLock<Vec<Arc<Model>>> = OnceLock::new();
+    let models = MODELS.get_or_init(|| {
+        BUNDLES
+            .iter()
+            .map(|dir| Arc::new(Model::load(Path::new(dir), &[1, 2, 4, 8]).unwrap()))
+            .collect()
+    });
+    let index = BUNDLES.iter().position(|b| *b == bundle).unwrap();
+    models[index].clone()
 }
 
 fn mary() -> &'static (Pcm, Vec<WordSpan>) {
@@ -48,8 +59,8 @@ fn at_rate(rate: u32) -> (Pcm, Vec<WordSpan>) {
     (pcm, words)
 }
 
-fn offline(pcm: &Pcm, words: &[WordSpan]) -> Vec<Pose> {
-    generate(&model(), pcm, Some(words), RotationFormat::QuatXyzw, None)
+fn offline(model: &Arc<Model>, pcm: &Pcm, words: &[WordSpan]) -> Vec<Pose> {
+    generate(model, pcm, Some(words), RotationFormat::QuatXyzw, None)
         .unwrap()
         .poses
 }
@@ -57,6 +68,7 @@ fn offline(pcm: &Pcm, words: &[WordSpan]) -> Vec<Pose> {
 /// A live stream: chunks of audio, each word sent before the audio reaches
 /// its start, work run after every message (as the engine does).
 struct Feed<'a> {
+    model: Arc<Model>,
     pcm: &'a Pcm,
     words: Vec<WordSpan>,
     chunks: Vec<usize>,
@@ -66,7 +78,7 @@ impl Feed<'_> {
     fn session(&self) -> Session {
         let mut options = SessionOptions::new(self.pcm.sample_rate, true);
         options.rotation = RotationFormat::QuatXyzw;
-        Session::new(model(), options).unwrap()
+        Session::new(self.model.clone(), options).unwrap()
     }
 
     /// Sends the next message; false once the stream has ended.
@@ -104,7 +116,7 @@ impl Feed<'_> {
 
 fn streamed(feed: &Feed) -> Vec<Pose> {
     let mut session = feed.session();
-    let mut inference = model().inference().unwrap();
+    let mut inference = feed.model.inference().unwrap();
     let mut batcher = Batcher::default();
     let (mut sent, mut words_sent) = (0, 0);
     let mut poses = Vec::new();
@@ -130,13 +142,15 @@ proptest! {
     #![proptest_config(ProptestConfig::with_cases(10))]
     #[test]
     fn streaming_in_any_chunks_equals_offline(
+        bundle in prop::sample::select(BUNDLES.to_vec()),
         rate in prop::sample::select(vec![16000u32, 22050, 44100, 48000]),
         chunks in prop::collection::vec(1usize..6000, 1..20),
         keys in prop::collection::vec(any::<u32>(), 64),
     ) {
         let (pcm, words) = at_rate(rate);
-        let expected = offline(&pcm, &words);
-        let feed = Feed { pcm: &pcm, words: shuffled(&words, &keys), chunks };
+        let model = model(bundle);
+        let expected = offline(&model, &pcm, &words);
+        let feed = Feed { model, pcm: &pcm, words: shuffled(&words, &keys), chunks };
         let poses = streamed(&feed);
         prop_assert_eq!(poses.len(), expected.len());
         prop_assert!(poses == expected, "streamed poses differ from offline");
@@ -145,7 +159,12 @@ proptest! {
 
 #[test]
 fn sessions_batched_together_equal_each_alone() {
-    let model = model();
+    for bundle in BUNDLES {
+        batched_sessions_equal_each_alone(&model(bundle));
+    }
+}
+
+fn batched_sessions_equal_each_alone(model: &Arc<Model>) {
     let inputs: Vec<(Pcm, Vec<WordSpan>)> = [48000, 16000, 44100, 24000, 22050]
         .into_iter()
         .map(at_rate)
@@ -154,6 +173,7 @@ fn sessions_batched_together_equal_each_alone() {
         .iter()
         .enumerate()
         .map(|(i, (pcm, words))| Feed {
+            model: model.clone(),
             pcm,
             words: words.clone(),
             chunks: vec![480 + 397 * i, 1200, 7 + i],
@@ -195,11 +215,52 @@ fn sessions_batched_together_equal_each_alone() {
         "sessions did share batches ({largest_batch})"
     );
     for ((pcm, words), got) in inputs.iter().zip(&poses) {
-        let alone = offline(pcm, words);
+        let alone = offline(model, pcm, words);
         assert_eq!(got.len(), alone.len());
         assert!(
             got == &alone,
             "a batched session differs from its offline run"
         );
+    }
+}
+
+/// Fed up to one sample short of each frame's deadline, then that sample
+/// (at the model's own rate, so no resampler delays anything): the pose of
+/// frame t comes once the audio to the end of frame t + latency_frames is
+/// in, and not one sample earlier.
+#[test]
+fn each_pose_leaves_exactly_when_its_latency_says() {
+    for bundle in BUNDLES {
+        let model = model(bundle);
+        let rate = model.bundle.audio.sample_rate;
+        let hop = model.bundle.audio.hop_length;
+        let latency = model.bundle.latency_frames();
+        let mut session = Session::new(model.clone(), SessionOptions::new(rate, false)).unwrap();
+        let mut inference = model.inference().unwrap();
+        let mut batcher = Batcher::default();
+        let speech = &mary().0.samples;
+        let mut pushed = 0;
+        let mut push_until = |session: &mut Session, end: usize| {
+            session.push_audio(&speech[pushed..end]).unwrap();
+            pushed = end;
+            batcher
+                .run_until_idle(&mut [&mut *session], &mut inference)
+                .unwrap();
+            session.take_poses().map(|p| p.frame).collect::<Vec<_>>()
+        };
+        for frame in 0..5 {
+            let needed = (frame + 1 + latency) * hop;
+            let early = push_until(&mut session, needed - 1);
+            assert!(
+                early.is_empty(),
+                "{bundle}: {early:?} before {needed} samples"
+            );
+            let due = push_until(&mut session, needed);
+            assert_eq!(
+                due,
+                [frame as u64],
+                "{bundle}: frame {frame} at {needed} samples"
+            );
+        }
     }
 }

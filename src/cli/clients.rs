@@ -63,6 +63,15 @@ fn count(n: u64, noun: &str) -> String {
     }
 }
 
+/// "34 frames (1133 ms)".
+fn frames_as_time(frames: u64, fps: f64) -> String {
+    format!(
+        "{} ({:.0} ms)",
+        count(frames, "frame"),
+        1000.0 * frames as f64 / fps
+    )
+}
+
 /// Streams, with a status line every second, writes the outputs and prints
 /// a summary.
 pub(super) fn stream_and_save(
@@ -108,8 +117,10 @@ pub(super) fn stream_and_save(
         _ => String::new(),
     };
     eprintln!(
-        "streamed {:.2} s of audio: {}, {}{latency}",
+        "streamed {:.2} s of audio with model {} (poses {} after their audio): {}, {}{latency}",
         streamed.audio_seconds,
+        streamed.model,
+        frames_as_time(streamed.latency_frames, streamed.fps),
         count(streamed.poses.len() as u64, "frame"),
         count(streamed.warnings.len() as u64, "warning"),
     );
@@ -241,6 +252,7 @@ pub(super) fn load_plan(
         chunk: std::time::Duration::from_millis(20),
         pose_format: crate::server::protocol::PoseFormat::Json,
         target: None,
+        model: None,
     })
 }
 

@@ -213,6 +213,10 @@ pub enum Command {
         /// API key, sent as `Authorization: Bearer KEY`.
         #[arg(long, env = "RECELL_API_KEY", hide_env_values = true)]
         api_key: Option<String>,
+        /// The server model to use (GET /v1/model lists them). Default: the
+        /// server's default model.
+        #[arg(long)]
+        model: Option<String>,
         #[command(flatten)]
         mic: MicArgs,
     },
@@ -256,6 +260,9 @@ pub enum Command {
         /// Have every session's poses retargeted onto this server target.
         #[arg(long)]
         target: Option<String>,
+        /// The server model every session uses. Default: the server's default.
+        #[arg(long)]
+        model: Option<String>,
     },
     /// Measure inference on one thread: per-tick time of the graphs and of
     /// the whole session pipeline at each batch size, and the real-time
@@ -329,6 +336,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             jsonl,
             rotation,
             api_key,
+            model,
             mic,
         } => {
             let outputs = StreamOutputs { bvh, jsonl };
@@ -342,6 +350,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
                 sample_rate,
                 words,
                 rotation,
+                model,
             };
             if mic.mic {
                 return stream_microphone(plan(mic.send_rate), &mic, &outputs);
@@ -366,10 +375,12 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             api_key,
             pose_format,
             target,
+            model,
         } => {
             let mut plan = load_plan(url, sessions, duration, &wav, words.as_deref(), api_key)?;
             plan.pose_format = pose_format;
             plan.target = target;
+            plan.model = model;
             load(plan, ramp, json.as_deref())
         }
         Command::Bench {

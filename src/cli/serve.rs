@@ -1,38 +1,27 @@
 //! `recell serve`: logging, the async runtime, the model load and the
 //! shutdown signals around `server::run`.
 
-use std::sync::Arc;
-
 use anyhow::Context;
 
-use super::offline::bundle_or_default;
-use crate::model::{DEFAULT_BATCH_SIZES, Model};
-use crate::server::{LogFormat, ServerConfig};
+use crate::model::DEFAULT_BATCH_SIZES;
+use crate::server::{BundleDir, LogFormat, NamedModel, ServerConfig};
 
 pub(super) fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
     init_logging(config.log_format);
     config.check().map_err(anyhow::Error::msg)?;
-    let bundle = bundle_or_default(config.bundle.as_deref())?;
-    // Planning every graph for every batch size takes seconds: say so.
-    tracing::info!(
-        bundle = %bundle.display(),
-        batch_sizes = ?DEFAULT_BATCH_SIZES,
-        "loading the model and planning its graphs for each batch size"
-    );
-    let loading = std::time::Instant::now();
-    let model = Arc::new(Model::load(&bundle, &DEFAULT_BATCH_SIZES)?);
-    let name = model.bundle.name.clone();
-    tracing::info!(
-        model = %name,
-        seconds = format!("{:.1}", loading.elapsed().as_secs_f64()),
-        "model ready"
-    );
+    let models = load_models(&config)?;
+    let names: Vec<&str> = models.iter().map(|m| m.name.as_str()).collect();
+    let names = names.join(", ");
     if check {
-        crate::server::targets::Targets::configured(&model.bundle.skeleton, &config)?;
-        println!(
-            "configuration OK; model {name:?} from {} loads",
-            bundle.display()
-        );
+        for named in &models {
+            let skeleton = &named.model.bundle.skeleton;
+            crate::server::targets::Targets::configured(skeleton, &config)
+                .with_context(|| format!("model '{}'", named.name))?;
+        }
+        let listing: Vec<String> = (models.iter())
+            .map(|m| format!("{} ({})", m.name, m.model.bundle.dir.display()))
+            .collect();
+        println!("configuration OK; the models load: {}", listing.join(", "));
         return Ok(());
     }
     let runtime = async_runtime()?;
@@ -41,9 +30,36 @@ pub(super) fn serve(config: ServerConfig, check: bool) -> anyhow::Result<()> {
             .await
             .with_context(|| format!("listening on {}", config.addr))?;
         let addr = listener.local_addr()?;
-        println!("recell serving model {name:?} at http://{addr}/ (stream: ws://{addr}/v1/stream)");
-        crate::server::run(config, model, listener, shutdown_signal()).await
+        println!(
+            "recell serving models {names} (default {}) at http://{addr}/ (stream: ws://{addr}/v1/stream)",
+            models[0].name
+        );
+        crate::server::run(config, models, listener, shutdown_signal()).await
     })
+}
+
+/// Loads every model the configuration serves, saying how long each took
+/// (planning every graph for every batch size takes seconds).
+fn load_models(config: &ServerConfig) -> anyhow::Result<Vec<NamedModel>> {
+    let bundles = BundleDir::configured(config)?;
+    let mut models = Vec::with_capacity(bundles.len());
+    for bundle in &bundles {
+        tracing::info!(
+            bundle = %bundle.dir.display(),
+            batch_sizes = ?DEFAULT_BATCH_SIZES,
+            "loading a model and planning its graphs for each batch size"
+        );
+        let loading = std::time::Instant::now();
+        let named = NamedModel::load(bundle, &DEFAULT_BATCH_SIZES)?;
+        tracing::info!(
+            model = %named.name,
+            latency_frames = named.model.bundle.latency_frames(),
+            seconds = format!("{:.1}", loading.elapsed().as_secs_f64()),
+            "model ready"
+        );
+        models.push(named);
+    }
+    Ok(models)
 }
 
 /// The runtime of the networked commands (serve, stream, load).

@@ -49,6 +49,7 @@ impl ConnectionError {
 pub struct Incoming {
     #[serde(rename = "type")]
     pub kind: String,
+    pub model: Option<String>,
     pub frame: Option<u64>,
     pub latency_frames: Option<u64>,
     pub fps: Option<f64>,

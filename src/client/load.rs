@@ -49,6 +49,8 @@ pub struct LoadPlan {
     pub pose_format: PoseFormat,
     /// A server target (rig) name to retarget onto, if any.
     pub target: Option<String>,
+    /// The server model to ask for; none: the server's default.
+    pub model: Option<String>,
 }
 
 /// What one session saw.
@@ -235,6 +237,9 @@ async fn run_session(plan: &LoadPlan, progress: &Progress) -> SessionResult {
                            "transcript": plan.words.is_some(), "pose_format": plan.pose_format});
     if let Some(target) = &plan.target {
         start["target"] = json!(target);
+    }
+    if let Some(model) = &plan.model {
+        start["model"] = json!(model);
     }
     let (writer, mut reader, ready) = match open(&plan.url, plan.api_key.as_deref(), &start).await {
         Ok(opened) => opened,

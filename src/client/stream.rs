@@ -43,6 +43,8 @@ pub struct StreamPlan {
     pub words: Option<Vec<WordSpan>>,
     /// Rotation format of the poses returned.
     pub rotation: RotationFormat,
+    /// The server model to ask for; none: the server's default.
+    pub model: Option<String>,
 }
 
 /// Where the audio comes from (mono samples at the plan's rate).
@@ -58,6 +60,10 @@ pub enum Audio {
 /// What a finished stream gave.
 #[derive(Debug, Clone)]
 pub struct Streamed {
+    /// The model that served the stream (`ready.model`), and how many frames
+    /// its poses trail their audio by.
+    pub model: String,
+    pub latency_frames: u64,
     pub poses: Vec<Pose>,
     pub skeleton: Skeleton,
     pub fps: f64,
@@ -91,7 +97,7 @@ pub async fn stream(
 ) -> Result<Streamed, ConnectionError> {
     let start = json!({"type": "start", "sample_rate": plan.sample_rate, "encoding": "pcm_f32le",
                        "pose_format": "binary", "rotation": "rotvec",
-                       "transcript": plan.words.is_some()});
+                       "transcript": plan.words.is_some(), "model": plan.model});
     let (mut writer, mut reader, ready) = open(&plan.url, plan.api_key.as_deref(), &start).await?;
     let fps = ready.fps.unwrap_or(30.0);
     let latency_frames = ready.latency_frames.unwrap_or(0);
@@ -105,6 +111,8 @@ pub async fn stream(
     }
     let (mut clock, sender) = start_sending(audio, plan.sample_rate, writer);
     let mut streamed = Streamed {
+        model: ready.model.clone().unwrap_or_default(),
+        latency_frames,
         poses: Vec::new(),
         skeleton,
         fps,

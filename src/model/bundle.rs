@@ -209,10 +209,20 @@ impl Bundle {
         json.into_bundle(dir).map_err(fail)
     }
 
-    /// Frames a pose waits for beyond its own: the future window, plus the
+    /// Frames past t that step t needs before the end of the stream: its
+    /// future window, and at least the frames its latent decodes beyond t
+    /// (poses t..t + poses_per_latent - 1, which must lie in the recording:
+    /// offline generation has a step for every frame but the last
+    /// poses_per_latent - 1). Only a window of fewer future frames than that
+    /// waits for the second.
+    pub fn step_reach(&self) -> usize {
+        self.future.max(self.poses_per_latent - 1)
+    }
+
+    /// Frames a pose waits for beyond its own: the step's reach, plus the
     /// frames the smoothing filter looks ahead.
     pub fn lookahead_frames(&self) -> usize {
-        self.future + self.smoothing.lookahead
+        self.step_reach() + self.smoothing.lookahead
     }
 
     /// Frames between a frame's own audio and its pose: the pose of frame t

@@ -8,6 +8,7 @@ use std::time::Duration;
 
 use clap::{Args, ValueEnum};
 
+use super::models::BundleDir;
 use super::targets::TargetFile;
 
 #[derive(Debug, Clone, Args)]
@@ -16,10 +17,18 @@ pub struct ServerConfig {
     /// other machines.
     #[arg(long, env = "RECELL_ADDR", default_value = "127.0.0.1:8080")]
     pub addr: SocketAddr,
-    /// The model bundle folder. Default: the default model (models/default
-    /// beside the binary or in the source tree).
-    #[arg(long, env = "RECELL_BUNDLE")]
-    pub bundle: Option<PathBuf>,
+    /// A model to serve: a bundle folder, DIR or NAME=DIR (without a name,
+    /// the one in its bundle.json). Repeat the flag for several models
+    /// (RECELL_BUNDLE: separated by `;`); the first is the default, and
+    /// `start.model` picks another. Without it, the bundles shipped in
+    /// models/ are served (default, low-latency).
+    #[arg(
+        long = "bundle",
+        env = "RECELL_BUNDLE",
+        value_delimiter = ';',
+        value_parser = BundleDir::parse
+    )]
+    pub bundles: Vec<BundleDir>,
     /// The folder served at / (the browser demo). Default: web/ beside the
     /// binary or in the source tree.
     #[arg(long, env = "RECELL_WEB")]

@@ -71,7 +71,7 @@ impl Live {
     pub(super) fn new(connection: &Connection, start: Start, handle: SessionHandle) -> Self {
         Self {
             decoder: PcmDecoder::new(start.encoding, start.channels),
-            fps: connection.state.model.fps,
+            fps: handle.fps(),
             latency_frames: handle.latency_frames(),
             handle,
             start,

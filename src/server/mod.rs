@@ -6,7 +6,7 @@
 //!
 //! Routes: `/v1/stream` (WebSocket, see proto/PROTOCOL.md), `/healthz`
 //! (alive), `/readyz` (serving with room for a session, else 503), `/metrics`
-//! (Prometheus text), `/v1/model` (bundle and skeleton), and `/` (the web/
+//! (Prometheus text), `/v1/model` (the models, their skeletons and targets), and `/` (the web/
 //! folder).
 //!
 //! Shutdown: when the `shutdown` future of [`run`] completes the listener
@@ -19,6 +19,7 @@ pub mod capacity;
 pub mod config;
 mod live;
 pub mod metrics;
+pub mod models;
 pub mod protocol;
 mod session;
 pub mod targets;
@@ -38,7 +39,6 @@ use axum::response::{IntoResponse, Response};
 use axum::routing::get;
 use axum::serve::ListenerExt;
 use serde::Deserialize;
-use serde_json::json;
 use tokio::net::TcpListener;
 use tokio::sync::{OwnedSemaphorePermit, Semaphore, watch};
 use tower_http::services::ServeDir;
@@ -46,12 +46,11 @@ use tracing::{info, warn};
 
 pub use config::{Limits, LogFormat, ServerConfig};
 pub use metrics::Metrics;
+pub use models::{BundleDir, NamedModel};
 
-use crate::engine::{Engine, EngineOptions};
-use crate::model::Model;
-use crate::stream::RotationFormat;
+use crate::engine::EngineOptions;
 use capacity::LoadMeter;
-use targets::Targets;
+use models::Models;
 
 /// Where the server is in its life.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -66,9 +65,7 @@ pub enum Phase {
 /// What every request handler shares.
 pub struct AppState {
     config: ServerConfig,
-    engine: Engine,
-    model: ModelInfo,
-    targets: Targets,
+    models: Models,
     metrics: Arc<Metrics>,
     slots: Arc<Semaphore>,
     load: LoadMeter,
@@ -77,66 +74,23 @@ pub struct AppState {
     instance: String,
 }
 
-/// The parts of the bundle that clients are told.
-struct ModelInfo {
-    fps: f64,
-    skeleton: serde_json::Value,
-    /// The `/v1/model` document.
-    description: String,
-}
-
-impl ModelInfo {
-    fn new(model: &Model, targets: &Targets) -> Self {
-        let bundle = &model.bundle;
-        let skeleton = bundle.skeleton.to_json();
-        let description = json!({
-            "name": bundle.name,
-            "protocol": protocol::PROTOCOL,
-            "fps": bundle.fps,
-            "latency_frames": bundle.latency_frames(),
-            "window": {"past": bundle.past, "future": bundle.future},
-            "smoothing": {
-                "window": bundle.smoothing.window,
-                "order": bundle.smoothing.order,
-                "lookahead": bundle.smoothing.lookahead,
-            },
-            "model_sample_rate": bundle.audio.sample_rate,
-            "vocabulary": bundle.vocabulary.symbols(),
-            "rotation_formats": RotationFormat::ALL.map(RotationFormat::name),
-            "skeleton": skeleton,
-            "targets": targets.describe(),
-            "provenance": bundle.provenance,
-            "metrics": bundle.metrics,
-        })
-        .to_string();
-        Self {
-            fps: bundle.fps,
-            skeleton,
-            description,
-        }
-    }
-}
-
 /// Serves until `shutdown` completes, then drains (see the module docs).
 pub async fn run(
     config: ServerConfig,
-    model: Arc<Model>,
+    models: Vec<NamedModel>,
     listener: TcpListener,
     shutdown: impl Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     config.check().map_err(anyhow::Error::msg)?;
-    let targets = Targets::configured(&model.bundle.skeleton, &config)?;
     let metrics = Arc::new(Metrics::new());
-    let engine = Engine::with_options(
-        model.clone(),
-        EngineOptions {
-            threads: config.engine_threads,
-            batch_window: config.batch_window(),
-            observer: metrics.clone(),
-        },
-    )?;
+    let options = EngineOptions {
+        threads: config.engine_threads,
+        batch_window: config.batch_window(),
+        observer: metrics.clone(),
+    };
+    let models = Models::start(models, &config, &options)?;
     let web = web_dir(config.web.as_deref());
-    let lone_session = lone_session_seconds(model.clone()).await?;
+    let lone_session = lone_session_seconds(&models).await?;
     info!(
         cpu_share = format!("{lone_session:.3}"),
         "a lone session's CPU seconds per second, until sessions are measured"
@@ -145,10 +99,8 @@ pub async fn run(
         slots: Arc::new(Semaphore::new(config.limits.max_sessions)),
         load: LoadMeter::new(config.limits.max_cpu_load, lone_session),
         phase: watch::Sender::new(Phase::Serving),
-        model: ModelInfo::new(&model, &targets),
-        targets,
+        models,
         instance: instance_id(),
-        engine,
         metrics,
         config,
     });
@@ -180,10 +132,17 @@ pub async fn run(
     Ok(())
 }
 
-/// See `capacity::lone_session_seconds`; off the runtime's threads.
-async fn lone_session_seconds(model: Arc<Model>) -> anyhow::Result<f64> {
-    let seconds = tokio::task::spawn_blocking(move || capacity::lone_session_seconds(&model));
-    Ok(seconds.await??)
+/// See `capacity::lone_session_seconds`: the dearest model's, off the
+/// runtime's threads, so that admission errs on the safe side until
+/// sessions are measured.
+async fn lone_session_seconds(models: &Models) -> anyhow::Result<f64> {
+    let mut dearest: f64 = 0.0;
+    for served in models.iter() {
+        let model = served.model.clone();
+        let seconds = tokio::task::spawn_blocking(move || capacity::lone_session_seconds(&model));
+        dearest = dearest.max(seconds.await??);
+    }
+    Ok(dearest)
 }
 
 /// Samples the server's load until the server is gone.
@@ -325,7 +284,7 @@ async fn metrics_text(State(state): State<Arc<AppState>>) -> Response {
 }
 
 async fn model_description(State(state): State<Arc<AppState>>, headers: HeaderMap) -> Response {
-    let body = state.model.description.clone();
+    let body = state.models.description().to_string();
     let response = ([(header::CONTENT_TYPE, "application/json")], body).into_response();
     admission::share_with_page(&state.config, &headers, response)
 }

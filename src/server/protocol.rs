@@ -7,6 +7,7 @@ use serde::{Deserialize, Serialize};
 use serde_json::json;
 
 use crate::audio::wav::mix_to_mono;
+use crate::engine::SessionHandle;
 use crate::stream::{Pose, RotationFormat, Summary, Warning};
 use crate::text::WordSpan;
 
@@ -181,6 +182,10 @@ pub struct Start {
     /// joint map (`targets` resolves it).
     #[serde(default)]
     pub target: Option<serde_json::Value>,
+    /// The model to serve the session with, by its server name; none: the
+    /// server's default.
+    #[serde(default)]
+    pub model: Option<String>,
 }
 
 fn one_channel() -> u16 {
@@ -318,8 +323,8 @@ impl PcmDecoder {
 pub fn ready_json(
     session: &str,
     start: &Start,
-    fps: f64,
-    latency_frames: usize,
+    model: &str,
+    handle: &SessionHandle,
     skeleton: &serde_json::Value,
     target: Option<&str>,
 ) -> String {
@@ -327,8 +332,10 @@ pub fn ready_json(
         "type": "ready",
         "protocol": PROTOCOL,
         "session": session,
-        "fps": fps,
-        "latency_frames": latency_frames,
+        "model": model,
+        "fps": handle.fps(),
+        "latency_frames": handle.latency_frames(),
+        "latency_ms": 1000.0 * handle.latency_frames() as f64 / handle.fps(),
         "sample_rate": start.sample_rate,
         "pose_format": start.pose_format,
         "rotation": start.rotation,

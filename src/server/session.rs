@@ -19,6 +19,7 @@ use tracing::{Instrument, debug, info, info_span};
 
 use super::config::Limits;
 use super::live::Live;
+use super::models::Served;
 use super::protocol::{ClientMessage, ErrorCode, Fault, Start, end_json, ready_json};
 use super::targets::Target;
 use super::{AppState, Phase};
@@ -237,7 +238,7 @@ impl<'a> Connection<'a> {
     }
 
     async fn run(mut self, writer: &mut Writer, reader: &mut Reader) -> Outcome {
-        let (start, target) = match self.receive_start(reader).await {
+        let (start, served, target) = match self.receive_start(reader).await {
             Ok(accepted) => accepted,
             Err(Stop::Fault(fault)) => return Outcome::Failed(fault),
             Err(Stop::Vanished) => return Outcome::Vanished,
@@ -248,8 +249,7 @@ impl<'a> Connection<'a> {
             events: sender,
             overflowed: overflowed.clone(),
         };
-        let handle = match self
-            .state
+        let handle = match served
             .engine
             .open(self.session_options(&start, target.as_ref()), sink)
         {
@@ -261,20 +261,20 @@ impl<'a> Connection<'a> {
         let id = format!("{}-{}", self.state.instance, handle.id());
         tracing::Span::current().record("id", id.as_str());
         info!(
+            model = served.name,
             sample_rate = start.sample_rate,
             channels = start.channels,
             pose_pacing = start.pacing.name(),
             transcript = start.transcript,
             "session started"
         );
-        let model = &self.state.model;
         let skeleton = target.as_ref().map(|t| t.retargeter.target().to_json());
         let ready = ready_json(
             &id,
             &start,
-            model.fps,
-            handle.latency_frames(),
-            skeleton.as_ref().unwrap_or(&model.skeleton),
+            &served.name,
+            &handle,
+            skeleton.as_ref().unwrap_or(&served.skeleton),
             target.as_ref().map(|t| t.name.as_str()),
         );
         if let Err(stop) = write(writer, Message::Text(ready.into()), self.limits).await {
@@ -307,11 +307,11 @@ impl<'a> Connection<'a> {
     }
 
     /// Waits for the `start` message and checks it against the limits; its
-    /// target, if it names one, comes back resolved.
+    /// model and its target, if it names one, come back resolved.
     async fn receive_start(
         &mut self,
         reader: &mut Reader,
-    ) -> Result<(Start, Option<Target>), Stop> {
+    ) -> Result<(Start, &'a Served, Option<Target>), Stop> {
         loop {
             let message = tokio::select! {
                 message = reader.next() => message,
@@ -341,7 +341,7 @@ impl<'a> Connection<'a> {
         }
     }
 
-    fn check_start(&self, start: Start) -> Result<(Start, Option<Target>), Fault> {
+    fn check_start(&self, start: Start) -> Result<(Start, &'a Served, Option<Target>), Fault> {
         let limits = self.limits;
         let rates = limits.min_sample_rate..=limits.max_sample_rate;
         if !rates.contains(&start.sample_rate) {
@@ -362,11 +362,15 @@ impl<'a> Connection<'a> {
                 ),
             ));
         }
+        let bad_start = |message| Fault::new(ErrorCode::BadStart, message);
+        let served = (self.state.models)
+            .resolve(start.model.as_deref())
+            .map_err(bad_start)?;
         let target = (start.target.as_ref())
-            .map(|spec| self.state.targets.resolve(spec))
+            .map(|spec| served.targets.resolve(spec))
             .transpose()
-            .map_err(|message| Fault::new(ErrorCode::BadStart, message))?;
-        Ok((start, target))
+            .map_err(bad_start)?;
+        Ok((start, served, target))
     }
 
     /// Unwraps what the reader gave: `None` for control frames the loop can

@@ -63,15 +63,7 @@ impl TargetFile {
         let (name, files) = text
             .split_once('=')
             .ok_or_else(|| format!("'{text}' is not NAME=RIG or NAME=RIG,MAP"))?;
-        let well_named = !name.is_empty()
-            && name
-                .chars()
-                .all(|c| c.is_ascii_alphanumeric() || c == '-' || c == '_');
-        if !well_named {
-            return Err(format!(
-                "target name '{name}' must be letters, digits, '-' or '_'"
-            ));
-        }
+        super::models::check_name("target", name)?;
         let (rig, map) = match files.split_once(',') {
             Some((rig, map)) => (rig, Some(PathBuf::from(map))),
             None => (files, None),

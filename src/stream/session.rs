@@ -4,16 +4,21 @@
 //! graph: it turns audio into feature frames, says which frames need encoding
 //! and which step is due, and takes back the encodings and latents that a
 //! driver (the offline loop or the engine's batches, see `batch`) computed.
-//! With frames numbered from 0 at the first sample:
+//! With frames numbered from 0 at the first sample, and the default model's
+//! window (P = 30 past and F = 30 future frames) and smoothing (4 frames
+//! ahead):
 //!
 //! - feature frame f exists once the MFCC of f has its whole window; its text
 //!   columns are read from the words known when f is encoded, which is when
 //!   the first step that needs it is due;
-//! - step t (latent t, t = 0 .. N-3) needs the encodings of frames t-30 ..
-//!   t+30 (zero frames outside the recording) and latent t-1, so it is due
-//!   once frame t+30 exists, or the stream has ended; one step at a time;
+//! - step t (latent t, t = 0 .. N-3) needs the encodings of frames t-P ..
+//!   t+F (zero frames outside the recording) and latent t-1, so it is due
+//!   once frame t+F exists (t+2 at least, see below), or the stream has
+//!   ended; one step at a time;
 //! - latent t decodes to poses t, t+1, t+2; pose t is final after latent t,
-//!   then smoothed once pose t+4 is final; then de-normalised and sent.
+//!   then smoothed once pose t+4 is final; then de-normalised and sent. A
+//!   window of F < 2 still waits for frame t+2: only then is latent t known
+//!   to be one that offline generation has (`Bundle::step_reach`).
 //!
 //! So the pose of frame t leaves once the audio up to the end of frame
 //! t + 34 is in: [`Session::latency_frames`]. At the end of the stream the
@@ -352,13 +357,14 @@ impl Session {
         if self.step_in_flight {
             return None;
         }
+        let bundle = &self.model.bundle;
         let t = self.next_step;
-        let last_needed = t + self.model.bundle.future;
         let due = match self.total_steps() {
             Some(total) => t < total,
-            None => last_needed < self.frames,
+            None => t + bundle.step_reach() < self.frames,
         };
-        due.then(|| t.saturating_sub(self.model.bundle.past)..(last_needed + 1).min(self.frames))
+        let window_end = (t + bundle.future + 1).min(self.frames);
+        due.then(|| t.saturating_sub(bundle.past)..window_end)
     }
 
     /// Appends the feature rows of the frames the due step needs that are
@@ -500,7 +506,8 @@ impl Session {
     /// Whether the due step is one that only the end of input made due: its
     /// window reaches past the audio, where zeros stand in for the future.
     pub fn due_step_needs_end(&self) -> bool {
-        self.due_step_frames().is_some() && self.next_step + self.model.bundle.future >= self.frames
+        self.due_step_frames().is_some()
+            && self.next_step + self.model.bundle.step_reach() >= self.frames
     }
 
     /// Whether the stream has ended and every pose has been computed.

@@ -221,41 +221,52 @@ test('the microphone streams and the figure gestures, with no error on the page'
   await page.close();
 });
 
-test('a WAV from the file input gets exactly the frames of `recell generate`, and downloads as a BVH', LIMIT, async () => {
-  const scratch = mkdtempSync(join(tmpdir(), 'recell-browser-'));
-  try {
-    const { page, problems } = await openDemo(shared.url);
-    await page.check('input[value="file"]');
-    await page.setInputFiles('#audio-file', mary);
-    await page.setInputFiles('#words-file', maryWords);
-    await page.click('#start');
-    await waitForState(page, ['done']);
-    const received = await page.evaluate(() => window.recellDemo.receivedPoses());
-    const offline = join(scratch, 'mary.jsonl');
-    execFileSync(recell, ['generate', mary, '--words', maryWords, '--format', 'jsonl', '-o', offline], { cwd: root });
-    const expected = readFileSync(offline, 'utf8').trim().split('\n').map((line) => JSON.parse(line));
-    assert.equal(received.length, expected.length, 'as many frames as offline generation');
-    received.forEach((pose, i) => {
-      assert.equal(pose.frame, expected[i].frame);
-      const got = [...pose.root, ...pose.rotations];
-      const want = [...expected[i].root, ...expected[i].rotations.flat()];
-      assert.equal(got.length, want.length);
-      const worst = Math.max(...got.map((v, k) => Math.abs(v - want[k])));
-      assert.ok(worst < 1e-3, `frame ${i}: differs by ${worst}`);
-    });
-    const [download] = await Promise.all([page.waitForEvent('download'), page.click('#download')]);
-    const bvh = join(scratch, 'download.bvh');
-    await download.saveAs(bvh);
-    const offlineBvh = join(scratch, 'mary.bvh');
-    execFileSync(recell, ['generate', mary, '--words', maryWords, '-o', offlineBvh], { cwd: root });
-    assertSameMotion(bvh, offlineBvh);
-    execFileSync(recell, ['bvh-info', bvh], { cwd: root }); // and recell reads it back
-    assert.deepEqual(problems, []);
-    await page.close();
-  } finally {
-    rmSync(scratch, { recursive: true, force: true });
-  }
-});
+for (const model of ['default', 'low-latency']) {
+  test(`with model ${model}, a WAV from the file input gets exactly the frames of \`recell generate\`, and downloads as a BVH`, LIMIT, async () => {
+    const scratch = mkdtempSync(join(tmpdir(), 'recell-browser-'));
+    try {
+      const { page, problems } = await openDemo(shared.url);
+      const bundle = resolve(root, 'models', model);
+      const served = await (await fetch(`${shared.url}/v1/model`)).json();
+      const latency = served.models.find((entry) => entry.name === model).latency_frames;
+      await page.selectOption('#model', model);
+      assert.match(await page.textContent('#latency'), new RegExp(`^${latency} frames `), 'the chosen model\'s latency, before the start');
+      await page.check('input[value="file"]');
+      await page.setInputFiles('#audio-file', mary);
+      await page.setInputFiles('#words-file', maryWords);
+      await page.click('#start');
+      await waitForState(page, ['done']);
+      const ready = await page.evaluate(() => window.recellDemo.ready);
+      assert.equal(ready.model, model);
+      assert.equal(ready.latency_frames, latency);
+      assert.match(await page.textContent('#latency'), new RegExp(`^${latency} frames .*${model}`));
+      const received = await page.evaluate(() => window.recellDemo.receivedPoses());
+      const offline = join(scratch, 'mary.jsonl');
+      execFileSync(recell, ['generate', mary, '--words', maryWords, '--bundle', bundle, '--format', 'jsonl', '-o', offline], { cwd: root });
+      const expected = readFileSync(offline, 'utf8').trim().split('\n').map((line) => JSON.parse(line));
+      assert.equal(received.length, expected.length, 'as many frames as offline generation');
+      received.forEach((pose, i) => {
+        assert.equal(pose.frame, expected[i].frame);
+        const got = [...pose.root, ...pose.rotations];
+        const want = [...expected[i].root, ...expected[i].rotations.flat()];
+        assert.equal(got.length, want.length);
+        const worst = Math.max(...got.map((v, k) => Math.abs(v - want[k])));
+        assert.ok(worst < 1e-3, `frame ${i}: differs by ${worst}`);
+      });
+      const [download] = await Promise.all([page.waitForEvent('download'), page.click('#download')]);
+      const bvh = join(scratch, 'download.bvh');
+      await download.saveAs(bvh);
+      const offlineBvh = join(scratch, 'mary.bvh');
+      execFileSync(recell, ['generate', mary, '--words', maryWords, '--bundle', bundle, '-o', offlineBvh], { cwd: root });
+      assertSameMotion(bvh, offlineBvh);
+      execFileSync(recell, ['bvh-info', bvh], { cwd: root }); // and recell reads it back
+      assert.deepEqual(problems, []);
+      await page.close();
+    } finally {
+      rmSync(scratch, { recursive: true, force: true });
+    }
+  });
+}
 
 for (const [character, rigFile, armJoint] of [
   ['unity-apose', 'unity-apose.bvh', 'LeftUpperArm'],

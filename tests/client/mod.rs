@@ -22,7 +22,7 @@ use tokio_tungstenite::tungstenite::{self, Message};
 use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 
 use recell::model::Model;
-use recell::server::{self, ServerConfig};
+use recell::server::{self, NamedModel, ServerConfig};
 
 pub struct TestServer {
     pub addr: SocketAddr,
@@ -31,11 +31,17 @@ pub struct TestServer {
 }
 
 impl TestServer {
+    /// A server of one model, under its bundle's name.
     pub async fn start(config: ServerConfig, model: Arc<Model>) -> TestServer {
+        Self::serving(config, vec![model.into()]).await
+    }
+
+    /// A server of several models, the first the default.
+    pub async fn serving(config: ServerConfig, models: Vec<NamedModel>) -> TestServer {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let (shutdown, signal) = oneshot::channel::<()>();
-        let task = tokio::spawn(server::run(config, model, listener, async {
+        let task = tokio::spawn(server::run(config, models, listener, async {
             let _ = signal.await;
         }));
         TestServer {
@@ -340,6 +346,17 @@ pub async fn http_get_with(
         .map(|(name, value)| (name.trim().to_lowercase(), value.trim().to_string()))
         .collect();
     (status, response_headers, body.to_string())
+}
+
+/// Streams a 16-bit WAV's samples in 20 ms chunks (at 48 kHz) after
+/// `start`, then `end`; returns `ready` and what followed.
+pub async fn stream_wav(server: &TestServer, wav: &str, start: Value) -> (Value, Transcript) {
+    let (mut client, ready) = Client::open(&server.url(), start).await;
+    for chunk in wav_bytes(wav).chunks(1920) {
+        client.send_audio(chunk).await;
+    }
+    client.send_json(serde_json::json!({"type": "end"})).await;
+    (ready, client.until_closed().await)
 }
 
 /// The samples of a 16-bit WAV file as little-endian bytes.

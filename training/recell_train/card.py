@@ -1,7 +1,7 @@
-"""python -m recell_train.card --bundle DIR --corpus CORPUS: write the bundle's
-MODEL_CARD.md from what the bundle and its corpus record (bundle.json,
-metrics.json and speech-metrics.json from recell_train.evaluate --data and
---speech, corpus.json from the generator) and copy the run's loss curves
+"""python -m recell_train.card --bundle DIR --corpus CORPUS [--latency-table TABLE.md]: write the
+bundle's MODEL_CARD.md from what the bundle and its corpus record (bundle.json, metrics.json and
+speech-metrics.json from recell_train.evaluate --data and --speech, corpus.json from the generator),
+with the latency table of recell_train.latency when one is given, and copy the run's loss curves
 beside it."""
 
 from __future__ import annotations
@@ -11,6 +11,8 @@ import json
 import shutil
 from collections import Counter
 from pathlib import Path
+
+from recell_train.latency import latency_frames, smoothing_lookahead
 
 METRIC_ROWS = [
     ("acceleration_cm_s2", "average acceleration, upper body (cm/s²)"),
@@ -65,7 +67,18 @@ SPEECH_MODES = [
 ]
 
 
-def speech_section(bundle: Path) -> str:
+def heard(recordings: dict, corpus: dict) -> str:
+    """Which of the evaluation's recordings the model heard in training (the corpus's real voices)."""
+    trained_on = set(corpus.get("real_recordings", [])) & set(recordings)
+    if not trained_on:
+        return "which the model never heard"
+    return (
+        f"{len(trained_on)} of which were among its training speech (the corpus's real voices; those with word "
+        "transcripts never were)"
+    )
+
+
+def speech_section(bundle: Path, corpus: dict) -> str:
     """The table of metrics on real recordings, when the bundle was evaluated on them."""
     path = bundle / "speech-metrics.json"
     if not path.is_file():
@@ -76,9 +89,9 @@ def speech_section(bundle: Path) -> str:
     with_words = sum(1 for r in recordings.values() if r["transcript"])
     return (
         f"On {len(recordings)} real recordings of human speech ({seconds / 60:.1f} min, `{Path(speech['data']).name}`; "
-        f"{with_words} with word transcripts), which the model never "
-        f"heard, computed by `python -m recell_train.evaluate --speech` (`speech-metrics.json` beside this card "
-        f"holds every recording's figures):\n\n" + metrics_table(speech, SPEECH_MODES)
+        f"{with_words} with word transcripts), {heard(recordings, corpus)}, computed by "
+        "`python -m recell_train.evaluate --speech` (`speech-metrics.json` beside this card holds every "
+        "recording's figures):\n\n" + metrics_table(speech, SPEECH_MODES)
     )
 
 
@@ -123,7 +136,27 @@ def selection_line(provenance: dict) -> str:
     )
 
 
-def write_card(bundle: Path, corpus_dir: Path, run: Path | None) -> Path:
+def lookahead_section(description: dict, latency_table: Path | None) -> str:
+    """How far the model looks ahead and what its poses wait for; the table of all bundles if given."""
+    window, smoothing = description["window"], description["smoothing"]
+    frames = latency_frames(description)
+    text = (
+        f"The model reads {window['past']} frames of speech before each frame and {window['future']} after it; "
+        f"its poses are smoothed by a Savitzky–Golay filter of {smoothing['window']} frames and order "
+        f"{smoothing['order']} that reads {smoothing_lookahead(description)} frames ahead. So a pose leaves "
+        f"{frames} frames ({1000 * frames / description['fps']:.0f} ms) after the end of its frame's audio, plus "
+        "what the server adds (`latency_frames` in `ready` and `GET /v1/model`)."
+    )
+    if latency_table is not None:
+        text += (
+            "\n\nThe bundles trained the same way with other windows, measured the same way "
+            "(`python -m recell_train.latency`; training/README.md says how each was made):\n\n"
+            + latency_table.read_text().strip()
+        )
+    return text
+
+
+def write_card(bundle: Path, corpus_dir: Path, run: Path | None, latency_table: Path | None = None) -> Path:
     description = json.loads((bundle / "bundle.json").read_text())
     metrics = json.loads((bundle / "metrics.json").read_text())
     corpus = json.loads((corpus_dir / "corpus.json").read_text())
@@ -132,6 +165,8 @@ def write_card(bundle: Path, corpus_dir: Path, run: Path | None) -> Path:
     if run is not None and (run / "loss.png").is_file():
         shutil.copyfile(run / "loss.png", bundle / "loss.png")
     minutes = provenance["training_seconds"] / 60
+    past, future = description["window"]["past"], description["window"]["future"]
+    kept = len(description["pose"]["kept_channels"])
     text = f"""# Model card: `{description["name"]}`
 
 **Trained on synthetic data only.** The GENEA 2022 data that ReCell was designed for is licence-gated and
@@ -152,9 +187,9 @@ folders (training/README.md).
 
 ## Model
 ReCell as in the paper (§3.2–3.4): highway frame encoder (3 × 150), bidirectional GRU (150) read at the window
-centre over 61 frames (30 past, 30 future), previous-output highway, fused to the {description["latent_size"]}-d
-latent of a windowed auto-encoder over 3 poses ({len(description["pose"]["kept_channels"])} kept pose channels,
-{len(description["pose"]["channels"]) - len(description["pose"]["kept_channels"])} constant ones re-inserted).
+centre over {past + 1 + future} frames ({past} past, {future} future), previous-output highway, fused to the
+{description["latent_size"]}-d latent of a windowed auto-encoder over 3 poses ({kept} kept pose channels,
+{len(description["pose"]["channels"]) - kept} constant ones re-inserted).
 Input per frame: 26 MFCC, {description["input"]["text_columns"][1] - description["input"]["text_columns"][0]}
 one-hot text columns and a transcript flag; {int(config["no_transcript_share"] * 100)} % of the training
 sub-sequences had the text and the flag zeroed, so the model also gestures from audio alone.
@@ -189,12 +224,16 @@ motion follows its own speech.
 {quality_remark(metrics)}
 
 ### Real voices
-{speech_section(bundle)}
+{speech_section(bundle, corpus)}
+
+## Lookahead and latency
+{lookahead_section(description, latency_table)}
 
 ## Limits
 - Synthetic voices and procedural motion only: expect the generator's gesture repertoire, not human variety.
 - English text features (characters seen in the synthetic transcripts); other characters become UNK.
-- 1 s of lookahead: poses trail the speech by the window's 30 future frames plus smoothing.
+- Poses trail the speech by {latency_frames(description)} frames (*Lookahead and latency*); send the audio
+  ahead of playback where it is known in advance (TTS), or choose a model that looks less far ahead.
 """
     path = bundle / "MODEL_CARD.md"
     path.write_text(text)
@@ -206,8 +245,9 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--bundle", type=Path, required=True)
     parser.add_argument("--corpus", type=Path, required=True, help="the synthetic corpus (its corpus.json)")
     parser.add_argument("--run", type=Path, help="the training run, for its loss curves")
+    parser.add_argument("--latency-table", type=Path, help="the table of python -m recell_train.latency")
     args = parser.parse_args(argv)
-    print(write_card(args.bundle, args.corpus, args.run))
+    print(write_card(args.bundle, args.corpus, args.run, args.latency_table))
 
 
 if __name__ == "__main__":

@@ -33,6 +33,7 @@ const ui = {
   audioFile: $('audio-file'),
   wordsFile: $('words-file'),
   fileFields: $('file-fields'),
+  model: $('model'),
   character: $('character'),
   server: $('server'),
   token: $('token'),
@@ -107,6 +108,31 @@ function useSkeleton(skeleton) {
   stage.show(figure);
 }
 
+/** "34 frames (1.13 s)": how far a model's poses trail their audio. */
+function latencyText(frames, fps) {
+  return `${frames} frames (${(frames / fps).toFixed(2)} s)`;
+}
+
+/** The models the server serves (GET /v1/model `models`), the default first and chosen. */
+function listModels(models) {
+  for (const model of models) {
+    const option = document.createElement('option');
+    option.value = model.name;
+    option.textContent = `${model.name} (${(model.latency_frames / model.fps).toFixed(2)} s behind the voice)`;
+    ui.model.append(option);
+  }
+}
+
+/** The /v1/model entry of the model chosen. */
+function chosenModel() {
+  return (demo.model.models ?? [demo.model]).find((model) => model.name === ui.model.value) ?? demo.model;
+}
+
+function showChosenModel() {
+  const model = chosenModel();
+  ui.latency.textContent = latencyText(model.latency_frames, model.fps);
+}
+
 /** The characters: the model's own figure, then each rig the server offers (GET /v1/model `targets`). */
 function listCharacters(targets) {
   for (const target of targets) {
@@ -128,8 +154,9 @@ async function loadModel() {
     return;
   }
   useSkeleton(demo.model.skeleton);
+  listModels(demo.model.models ?? [demo.model]);
   listCharacters(demo.model.targets ?? []);
-  ui.latency.textContent = `${demo.model.latency_frames} frames (${(demo.model.latency_frames / demo.model.fps).toFixed(2)} s)`;
+  showChosenModel();
   setState('idle', `ready: model “${demo.model.name}”`);
 }
 
@@ -255,7 +282,7 @@ function ready(message) {
   run.fps = message.fps;
   run.delaySeconds = message.latency_frames / message.fps + SYNC_MARGIN_SECONDS;
   ui.session.textContent = message.session;
-  ui.latency.textContent = `${message.latency_frames} frames (${(message.latency_frames / message.fps).toFixed(2)} s)`;
+  ui.latency.textContent = `${latencyText(message.latency_frames, message.fps)}, model “${message.model}”`;
   useSkeleton(message.skeleton);
   const { source } = run;
   if (source.microphone) {
@@ -348,6 +375,7 @@ async function start() {
       encoding: source.encoding,
       channels: source.channels,
       transcript: source.words.length > 0,
+      model: ui.model.value,
       ...(ui.character.value ? { target: ui.character.value } : {}),
     },
     words: source.words,
@@ -411,6 +439,7 @@ ui.form.addEventListener('change', (event) => {
   if (event.target.type === 'file') dropped = null;
   showFileFields();
 });
+ui.model.addEventListener('change', showChosenModel);
 ui.stop.addEventListener('click', stop);
 ui.download.addEventListener('click', download);
 document.body.addEventListener('dragover', (event) => {

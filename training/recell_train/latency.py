@@ -1,0 +1,99 @@
+"""python -m recell_train.latency BUNDLE... [-o TABLE.md]: the latency table of issue 18, one row per
+bundle: how far it looks ahead (its window's future frames, its smoothing's lookahead, the algorithmic
+latency that follows, in frames and milliseconds) against what that costs in motion, from the bundle's
+evaluations (metrics.json of `evaluate --data`, speech-metrics.json of `evaluate --speech`): wrist speed
+while the speaker talks, jerk, coupling gain and the longest frozen stretch, with the transcript and
+audio only, on the held-out synthetic clips and on the real recordings. The same table goes into
+training/README.md and the model cards (`card --latency-table`)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+# Frames past t that step t needs: at least the poses its latent decodes beyond t (src/model/bundle.rs,
+# `step_reach`).
+POSES_PER_LATENT = 3
+
+COLUMNS = [
+    ("wrist_speed_speaking_cm_s", "wrist speed while talking, cm/s"),
+    ("jerk_cm_s3", "jerk, cm/s³"),
+    ("coupling_gain", "coupling gain"),
+    ("frozen_longest_s", "longest frozen stretch, s"),
+]
+# (evaluation file, its two modes: with the transcript, audio only)
+EVALUATIONS = [
+    ("metrics.json", "held-out synthetic clips", ("with_transcript", "audio_only")),
+    ("speech-metrics.json", "real recordings with words", ("with_transcript", "transcribed_audio_only")),
+]
+
+
+def smoothing_lookahead(description: dict) -> int:
+    """Frames the bundle's smoothing reads ahead; bundles from before it was a setting say nothing and
+    have the centred filter (as the server reads them)."""
+    smoothing = description["smoothing"]
+    return smoothing.get("lookahead", smoothing["window"] // 2)
+
+
+def latency_frames(description: dict) -> int:
+    """The latency the server computes for the bundle (`Bundle::latency_frames`; the MFCC window of the
+    bundles here reaches no further than its own frame)."""
+    future = description["window"]["future"]
+    return max(future, POSES_PER_LATENT - 1) + smoothing_lookahead(description)
+
+
+def pair(values: dict, key: str, modes: tuple[str, str]) -> str:
+    return " / ".join("–" if values[mode].get(key) is None else f"{values[mode][key]:g}" for mode in modes)
+
+
+def row(bundle: Path) -> str:
+    description = json.loads((bundle / "bundle.json").read_text())
+    window, smoothing = description["window"], description["smoothing"]
+    frames = latency_frames(description)
+    cells = [
+        str(window["future"]),
+        f"SG({smoothing['window']}, {smoothing['order']}), {smoothing_lookahead(description)} ahead",
+        f"{frames} ({1000 * frames / description['fps']:.0f} ms)",
+    ]
+    for file, _, modes in EVALUATIONS:
+        path = bundle / file
+        values = json.loads(path.read_text()) if path.is_file() else None
+        cells += [pair(values, key, modes) if values else "not evaluated" for key, _ in COLUMNS]
+    return f"| `{description['name']}` | " + " | ".join(cells) + " |"
+
+
+def truth_row(bundles: list[Path]) -> list[str]:
+    """The held-out clips' own motion, for scale (every bundle here is evaluated on the same clips)."""
+    evaluated = [bundle / "metrics.json" for bundle in bundles if (bundle / "metrics.json").is_file()]
+    if not evaluated:
+        return []
+    natural = json.loads(evaluated[0].read_text())["natural"]
+    cells = ["–", "–", "–"] + ["–" if natural.get(key) is None else f"{natural[key]:g}" for key, _ in COLUMNS]
+    cells += ["–"] * len(COLUMNS)
+    return ["| ground truth of the held-out clips | " + " | ".join(cells) + " |"]
+
+
+def table(bundles: list[Path]) -> str:
+    header = ["bundle", "future frames F", "smoothing", "latency, frames"]
+    for _, where, _ in EVALUATIONS:
+        header += [f"{where}: {label}" for _, label in COLUMNS]
+    lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
+    lines += [row(bundle) for bundle in bundles] + truth_row(bundles)
+    return "\n".join(lines) + "\n\nEach pair: with the transcript / audio only.\n"
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(prog="python -m recell_train.latency", description=__doc__)
+    parser.add_argument("bundles", type=Path, nargs="+")
+    parser.add_argument("-o", "--out", type=Path, help="write the table here (else print it)")
+    args = parser.parse_args(argv)
+    text = table(args.bundles)
+    if args.out:
+        args.out.write_text(text)
+    else:
+        print(text, end="")
+
+
+if __name__ == "__main__":
+    main()
