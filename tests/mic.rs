@@ -13,8 +13,8 @@ mod client;
 use std::io::{BufRead, BufReader};
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
-use std::sync::Arc;
 use std::sync::mpsc::{Receiver, RecvTimeoutError};
+use std::sync::{Arc, Mutex, MutexGuard};
 use std::time::{Duration, Instant};
 
 use client::{TestServer, generated_lines, read_lines};
@@ -27,15 +27,25 @@ const DEVICE: &str = "pulseaudio:vmic.monitor";
 /// Everything a test waits for comes well within this.
 const PATIENCE: Duration = Duration::from_secs(60);
 
+/// One virtual microphone at a time: each plays and captures audio in real
+/// time, and four at once (a daemon, a feed, a client and a server each)
+/// on a 2-core machine starved the feed enough to drop audio (a capture
+/// that drifted by 27 ms against its WAV, in CI).
+static ONE_AT_A_TIME: Mutex<()> = Mutex::new(());
+
 /// A PulseAudio daemon of its own (runtime folder in a temp dir) with a
 /// null sink `vmic` at 48 kHz mono whose monitor is the default source.
 struct VirtualMic {
     dir: tempfile::TempDir,
     daemon: Child,
+    /// Held until the daemon is gone (fields drop after `drop`).
+    _turn: MutexGuard<'static, ()>,
 }
 
 impl VirtualMic {
     fn start() -> VirtualMic {
+        // A test that failed while holding the lock leaves nothing behind.
+        let turn = ONE_AT_A_TIME.lock().unwrap_or_else(|e| e.into_inner());
         let dir = tempfile::tempdir().unwrap();
         let daemon = Command::new("pulseaudio")
             .args([
@@ -54,7 +64,11 @@ impl VirtualMic {
             .stderr(Stdio::null())
             .spawn()
             .expect("running pulseaudio (scripts/setup-system installs it)");
-        let mic = VirtualMic { dir, daemon };
+        let mic = VirtualMic {
+            dir,
+            daemon,
+            _turn: turn,
+        };
         let deadline = Instant::now() + PATIENCE;
         while !mic.pactl(&["info"]) {
             assert!(Instant::now() < deadline, "pulseaudio did not come up");
@@ -89,7 +103,10 @@ impl VirtualMic {
             .expect("running sox");
         let pacat = Command::new("pacat")
             .args(["--playback", "--device=vmic", "--format=s16le"])
-            .args(["--rate=48000", "--channels=1", "--latency-msec=20"])
+            // A buffer of 200 ms: a feed starved for longer than its buffer
+            // leaves a gap in what the microphone hears, which the drift
+            // check would blame on the capture.
+            .args(["--rate=48000", "--channels=1", "--latency-msec=200"])
             .envs(self.env())
             .stdin(sox.stdout.take().unwrap())
             .spawn()
