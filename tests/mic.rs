@@ -19,7 +19,7 @@ use std::time::{Duration, Instant};
 
 use client::{TestServer, generated_lines, read_lines};
 use recell::audio::{StreamResampler, read_wav};
-use recell::model::Model;
+use recell::model::{Bundle, Model};
 use recell::server::ServerConfig;
 
 const SPEECH: &str = "tests/data/speech/mary.wav";
@@ -93,11 +93,16 @@ impl VirtualMic {
     }
 
     /// Plays a WAV into the sink in real time (16-bit, 48 kHz, mono, as
-    /// the sink takes it); returns the two processes of the pipe.
+    /// the sink takes it), then 3 s of silence; returns the two processes
+    /// of the pipe.
     fn play(&self, wav: &str) -> [Child; 2] {
         let mut sox = Command::new("sox")
             .args(["-q", wav, "-t", "raw", "-e", "signed", "-b", "16"])
             .args(["-c", "1", "-r", "48000", "-"])
+            // The silence keeps the sink busy until the capture ends: a null
+            // sink left without a stream renders in bursts of about 0.7 s,
+            // which its monitor hands over seconds late, all at once.
+            .args(["pad", "0", "3"])
             .stdout(Stdio::piped())
             .spawn()
             .expect("running sox");
@@ -275,6 +280,15 @@ fn assert_poses_are_those_of(jsonl: &Path, recorded: &Path) {
     );
 }
 
+/// The p50 of "from a sound at the microphone to its pose here: p50 X ms".
+fn heard_p50_ms(said: &str) -> f64 {
+    let line = said
+        .lines()
+        .find_map(|line| line.strip_prefix("from a sound at the microphone to its pose here: p50 "))
+        .unwrap_or_else(|| panic!("no end-to-end latency in:\n{said}"));
+    line.split(' ').next().unwrap().parse().unwrap()
+}
+
 #[tokio::test]
 async fn the_microphone_captures_the_speech_at_its_rate_and_level_and_gets_its_poses() {
     let server = server(&[]).await;
@@ -284,7 +298,8 @@ async fn the_microphone_captures_the_speech_at_its_rate_and_level_and_gets_its_p
         let mic = VirtualMic::start();
         let device = ["--device", DEVICE, "--duration", "4"].map(String::from);
         let mut stream = MicStream::start(&mic, device.into_iter().chain(flags));
-        stream.wait_for("capturing from pulseaudio:vmic.monitor (1 ch, 48000 Hz");
+        stream.wait_for("microphone pulseaudio:vmic.monitor (1 ch, 48000 Hz");
+        stream.wait_for("capturing from pulseaudio:vmic.monitor");
         wait_all(mic.play(SPEECH));
         let (succeeded, said) = stream.finish();
         assert!(succeeded, "{said}");
@@ -293,6 +308,16 @@ async fn the_microphone_captures_the_speech_at_its_rate_and_level_and_gets_its_p
     .await;
     assert!(said.contains("captured 4.00 s"), "{said}");
     assert!(said.contains("120 frames"), "{said}");
+    // A pose leaves the server a model latency after its frame's audio,
+    // so it reaches the client at least that long after the sound; the
+    // capture, the 20 ms chunks and the server add a little more.
+    let heard = heard_p50_ms(&said);
+    let bundle = Bundle::load(Path::new("models/default")).unwrap();
+    let model = 1000.0 * bundle.latency_frames() as f64 / bundle.fps;
+    assert!(
+        (model..model + 500.0).contains(&heard),
+        "a sound's pose came {heard} ms after it; the model's latency is {model} ms\n{said}"
+    );
 
     let captured = read_wav(&outputs.recorded).unwrap();
     assert_eq!(captured.sample_rate, 24000);
@@ -354,11 +379,13 @@ async fn a_refused_microphone_session_is_a_clear_error_and_stops_the_capture() {
         said
     })
     .await;
-    // The device named by its description, not its id.
+    // The device named by its description, not its id, was found; the
+    // capture never began.
     assert!(
-        said.contains("capturing from pulseaudio:vmic.monitor"),
+        said.contains("microphone pulseaudio:vmic.monitor"),
         "{said}"
     );
+    assert!(!said.contains("capturing from"), "{said}");
     assert!(
         said.contains("bad_start") && said.contains("24000 Hz"),
         "{said}"

@@ -15,6 +15,8 @@
 //! output sample n sits at time n / rate_out (benches/BENCHMARKS.md, "A
 //! low-delay resampler").
 
+use std::time::Duration;
+
 use audioadapter_buffers::direct::InterleavedSlice;
 use rubato::{Fft, FixedSync, Indexing, Resampler};
 
@@ -123,6 +125,18 @@ impl StreamResampler {
                 emitted: 0,
             },
         })
+    }
+
+    /// How far the output trails its input: output sample n stands for the
+    /// input at time n / rate_out - lag (the filter's delay, left in when
+    /// downsampling; zero otherwise).
+    pub fn lag(&self) -> Duration {
+        match &self.converter {
+            Some(converter) if self.input_rate > self.output_rate => {
+                Duration::from_secs_f64(converter.output_delay() as f64 / self.output_rate as f64)
+            }
+            _ => Duration::ZERO,
+        }
     }
 
     /// Resamples what `input` completes and appends it to `out`.
@@ -266,6 +280,11 @@ mod tests {
         ] {
             let out = resample_all(rate_in, 24000, &sine(rate_in, 100.0));
             let (_, offset) = fit_sine(&out, 100.0, 24000.0);
+            let said = StreamResampler::new(rate_in, 24000).unwrap().lag();
+            assert!(
+                (said.as_secs_f64() - lag).abs() < 1e-9,
+                "{rate_in} Hz: lag() {said:?}"
+            );
             assert!(
                 (offset + lag).abs() <= 0.5 / rate_in as f64 + 1e-7,
                 "{rate_in} Hz: offset {offset} s, expected {} s",

@@ -104,18 +104,8 @@ pub(super) fn stream_and_save(
             .collect();
         Motion::new(streamed.skeleton.clone(), 1.0 / streamed.fps, frames).write(path)?;
     }
-    let mut latencies = streamed.latencies.clone();
-    latencies.sort_by(f64::total_cmp);
-    let at = |q: f64| crate::client::quantile(&latencies, q);
-    let latency = match (at(0.5), at(0.99), latencies.last()) {
-        (Some(p50), Some(p99), Some(max)) => format!(
-            "; added latency p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
-            p50 * 1e3,
-            p99 * 1e3,
-            max * 1e3
-        ),
-        _ => String::new(),
-    };
+    let latency =
+        quantiles(&streamed.latencies).map_or(String::new(), |q| format!("; added latency {q}"));
     eprintln!(
         "streamed {:.2} s of audio with model {} (poses {} after their audio): {}, {}{latency}",
         streamed.audio_seconds,
@@ -124,6 +114,12 @@ pub(super) fn stream_and_save(
         count(streamed.poses.len() as u64, "frame"),
         count(streamed.warnings.len() as u64, "warning"),
     );
+    if let Some(heard) = quantiles(&streamed.heard_latencies) {
+        eprintln!(
+            "from a sound at the microphone to its pose here: {heard} (the model's {} included)",
+            frames_as_time(streamed.latency_frames, streamed.fps)
+        );
+    }
     eprintln!("{}", outputs.describe());
     if streamed.cut_short {
         return Err(CutShort {
@@ -133,6 +129,21 @@ pub(super) fn stream_and_save(
         .into());
     }
     Ok(())
+}
+
+/// "p50 2.3 ms, p99 4.1 ms, max 27.8 ms" of latencies in seconds; none
+/// when there are none.
+fn quantiles(latencies: &[f64]) -> Option<String> {
+    let mut sorted = latencies.to_vec();
+    sorted.sort_by(f64::total_cmp);
+    let at = |q: f64| crate::client::quantile(&sorted, q);
+    let (p50, p99, max) = (at(0.5)?, at(0.99)?, sorted.last()?);
+    Some(format!(
+        "p50 {:.1} ms, p99 {:.1} ms, max {:.1} ms",
+        p50 * 1e3,
+        p99 * 1e3,
+        max * 1e3
+    ))
 }
 
 #[cfg(not(feature = "mic"))]
@@ -187,11 +198,19 @@ pub(super) fn stream_microphone(
     };
     let runtime = async_runtime()?;
     let (capture, chunks) = mic::start(options)?;
-    let opened = &capture.opened;
+    let chosen = &capture.chosen;
     eprintln!(
-        "capturing from {} ({} ch, {} Hz, {}), sending mono at {} Hz; Ctrl-C ends the stream",
-        opened.device, opened.channels, opened.sample_rate, opened.sample_format, args.send_rate
+        "microphone {} ({} ch, {} Hz, {}), sending mono at {} Hz; connecting",
+        chosen.device, chosen.channels, chosen.sample_rate, chosen.sample_format, args.send_rate
     );
+    let starter = capture.starter();
+    let device = chosen.device.clone();
+    let start = Box::new(move || {
+        // A device that failed to open ends the chunks; finish says why.
+        if starter.start() {
+            eprintln!("capturing from {device}; Ctrl-C ends the stream");
+        }
+    });
     let stopper = capture.stopper();
     runtime.spawn(async move {
         if tokio::signal::ctrl_c().await.is_ok() {
@@ -202,7 +221,7 @@ pub(super) fn stream_microphone(
             }
         }
     });
-    let streamed = stream_and_save(&runtime, &plan, Audio::Live(chunks), outputs);
+    let streamed = stream_and_save(&runtime, &plan, Audio::Live { chunks, start }, outputs);
     // A failed session dropped the chunk receiver, which stops the capture.
     let captured = capture.finish();
     streamed?;

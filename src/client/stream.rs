@@ -48,13 +48,27 @@ pub struct StreamPlan {
 }
 
 /// Where the audio comes from (mono samples at the plan's rate).
-#[derive(Debug)]
 pub enum Audio {
     /// A whole recording, sent at `pace`.
     Recording { samples: Vec<f32>, speed: SendSpeed },
     /// Live audio, each chunk sent as it comes; the stream ends when the
     /// sending side closes.
-    Live(mpsc::Receiver<Vec<f32>>),
+    Live {
+        chunks: mpsc::Receiver<LiveChunk>,
+        /// Starts the source once the server is ready, so that nothing it
+        /// captures waits for the connection. Called on the runtime, it may
+        /// block while the device opens (a few milliseconds).
+        start: Box<dyn FnOnce() + Send>,
+    },
+}
+
+/// Live audio and when it was heard.
+#[derive(Debug, Clone)]
+pub struct LiveChunk {
+    pub samples: Vec<f32>,
+    /// When the sound of its first sample reached the microphone (by the
+    /// device's capture timestamps).
+    pub heard_at: std::time::Instant,
 }
 
 /// What a finished stream gave.
@@ -76,6 +90,10 @@ pub struct Streamed {
     /// Added latency of each live frame (real-time pace and live audio),
     /// seconds.
     pub latencies: Vec<f64>,
+    /// Live audio only: for each live frame, the time from the end of its
+    /// sound at the microphone to its pose here, seconds: the model's
+    /// latency, the capture path, the network and what the server adds.
+    pub heard_latencies: Vec<f64>,
 }
 
 /// Live counts for a status line.
@@ -120,15 +138,19 @@ pub async fn stream(
         audio_seconds: 0.0,
         cut_short: false,
         latencies: Vec::new(),
+        heard_latencies: Vec::new(),
     };
     let mut problem = None;
     let end = receive_until_end(&mut reader, |message, arrived| match message {
         Received::Binary(bytes) => match pose_from_binary(&bytes, fps, plan.rotation) {
             Ok(pose) => {
-                let latency = clock
-                    .computable_at(pose.frame, latency_frames, fps)
-                    .map(|due| arrived - due);
+                let times = clock.times_of(pose.frame, latency_frames, fps);
+                let latency = times.computable.map(|due| arrived - due);
                 streamed.latencies.extend(latency.map(|l| l.as_secs_f64()));
+                let heard = times.heard.map(|heard| arrived.into_std() - heard);
+                streamed
+                    .heard_latencies
+                    .extend(heard.map(|l| l.as_secs_f64()));
                 streamed.poses.push(pose);
                 on_status(Status {
                     frames: streamed.poses.len() as u64,
@@ -181,29 +203,46 @@ fn start_sending(
             let sender = send_recording(samples, speed, schedule, started, writer);
             (clock, tokio::spawn(sender))
         }
-        Audio::Live(chunks) => {
-            let (marks_out, marks) = mpsc::unbounded_channel();
+        Audio::Live { chunks, start } => {
+            start();
+            let (sent_out, sent) = mpsc::unbounded_channel();
             let clock = SendClock::Sent {
-                marks,
+                sent,
                 pending: VecDeque::new(),
                 sample_rate,
             };
-            (clock, tokio::spawn(send_live(chunks, marks_out, writer)))
+            (clock, tokio::spawn(send_live(chunks, sent_out, writer)))
         }
     }
 }
 
-/// When the audio that made a frame computable went out.
+/// When the audio that made a frame computable went out, and for live audio
+/// when the end of the frame's own sound was heard (live frames only).
+struct FrameTimes {
+    computable: Option<Instant>,
+    heard: Option<std::time::Instant>,
+}
+
+/// A live chunk as sent: samples `start..end` of the stream.
+#[derive(Debug, Clone, Copy)]
+struct SentChunk {
+    start: u64,
+    end: u64,
+    sent_at: Instant,
+    heard_at: std::time::Instant,
+}
+
+/// When each frame's audio was heard and went out.
 enum SendClock {
     /// A recording at real-time pace: its fixed schedule.
     Schedule {
         schedule: Schedule,
         started: Instant,
     },
-    /// Live audio: (samples sent so far, when) for every chunk, as sent.
+    /// Live audio: every chunk, as sent.
     Sent {
-        marks: mpsc::UnboundedReceiver<(u64, Instant)>,
-        pending: VecDeque<(u64, Instant)>,
+        sent: mpsc::UnboundedReceiver<SentChunk>,
+        pending: VecDeque<SentChunk>,
         sample_rate: u32,
     },
     /// As fast as the server reads: no latency to speak of.
@@ -211,29 +250,45 @@ enum SendClock {
 }
 
 impl SendClock {
-    /// `None` for the tail, which only the end of the stream made computable.
-    fn computable_at(&mut self, frame: u64, latency_frames: u64, fps: f64) -> Option<Instant> {
+    /// Nothing for the tail, which only the end of the stream made computable.
+    fn times_of(&mut self, frame: u64, latency_frames: u64, fps: f64) -> FrameTimes {
         match self {
-            Self::Schedule { schedule, started } => {
-                schedule.frame_computable_at(*started, frame, latency_frames, fps)
-            }
+            Self::Schedule { schedule, started } => FrameTimes {
+                computable: schedule.frame_computable_at(*started, frame, latency_frames, fps),
+                heard: None,
+            },
             Self::Sent {
-                marks,
+                sent,
                 pending,
                 sample_rate,
             } => {
-                while let Ok(mark) = marks.try_recv() {
-                    pending.push_back(mark);
+                while let Ok(chunk) = sent.try_recv() {
+                    pending.push_back(chunk);
                 }
                 let needed = samples_to_compute(frame, latency_frames, *sample_rate, fps);
-                // Poses come in frame order: chunks before the one that
-                // completed this frame are done with.
-                while pending.front().is_some_and(|&(sent, _)| sent < needed) {
+                let sound_end = samples_to_compute(frame, 0, *sample_rate, fps);
+                // Poses come in frame order: chunks that end before this
+                // frame's own sound does are done with.
+                while pending.front().is_some_and(|chunk| chunk.end < sound_end) {
                     pending.pop_front();
                 }
-                pending.front().map(|&(_, at)| at)
+                let computable = pending
+                    .iter()
+                    .find(|chunk| chunk.end >= needed)
+                    .map(|chunk| chunk.sent_at);
+                let heard = pending
+                    .front()
+                    .filter(|_| computable.is_some())
+                    .map(|chunk| {
+                        let into_chunk = (sound_end - chunk.start) as f64 / *sample_rate as f64;
+                        chunk.heard_at + Duration::from_secs_f64(into_chunk)
+                    });
+                FrameTimes { computable, heard }
             }
-            Self::Untimed => None,
+            Self::Untimed => FrameTimes {
+                computable: None,
+                heard: None,
+            },
         }
     }
 }
@@ -258,17 +313,23 @@ async fn send_recording(
 /// Sends each live chunk as it comes, noting when, then `end` once the
 /// source closes.
 async fn send_live(
-    mut chunks: mpsc::Receiver<Vec<f32>>,
-    marks: mpsc::UnboundedSender<(u64, Instant)>,
+    mut chunks: mpsc::Receiver<LiveChunk>,
+    sent_out: mpsc::UnboundedSender<SentChunk>,
     mut writer: Writer,
 ) -> Result<(), ConnectionError> {
     let mut sent = 0;
     while let Some(chunk) = chunks.recv().await {
-        sent += chunk.len() as u64;
-        // Noted before the send, so the mark is there before any pose it
-        // makes computable can come back.
-        let _ = marks.send((sent, Instant::now()));
-        send_samples(&mut writer, &chunk).await?;
+        let start = sent;
+        sent += chunk.samples.len() as u64;
+        // Noted before the send, so the note is there before any pose the
+        // chunk makes computable can come back.
+        let _ = sent_out.send(SentChunk {
+            start,
+            end: sent,
+            sent_at: Instant::now(),
+            heard_at: chunk.heard_at,
+        });
+        send_samples(&mut writer, &chunk.samples).await?;
     }
     send_end(&mut writer).await
 }
