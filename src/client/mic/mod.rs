@@ -1,27 +1,30 @@
 //! The microphone of `recell stream --mic` (cargo feature `mic`, so that the
-//! server build needs no sound libraries). cpal opens the input device; its
-//! audio callback only mixes each frame to mono and pushes it into a
-//! lock-free ring (rtrb), and notes in a second one when its first frame
-//! was captured (cpal's capture timestamp): no lock, allocation or blocking
-//! call there. A capture thread, which owns the cpal stream, drains the
-//! ring, resamples to the rate sent with rubato (the same streaming
-//! resampler the server uses), cuts 20 ms chunks, each with the moment its
-//! sound reached the microphone, and hands them to the async side; it can
-//! also record exactly what it sends as a WAV file.
+//! server build needs no sound libraries). This module finds the input
+//! device, opens it with cpal once told to start, and runs the capture
+//! thread, which owns the stream. [`callback`] is what runs in the audio
+//! callback (frames mixed to mono into a lock-free ring, with capture
+//! timestamps: no lock, allocation or blocking call there); [`pipeline`] is
+//! what the capture thread makes of them (resampled 20 ms chunks, each with
+//! the moment its sound reached the microphone, for the async side, and a
+//! WAV recording of exactly what is sent).
 
 use std::path::PathBuf;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, AtomicU64, Ordering};
 use std::thread::JoinHandle;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use cpal::traits::{DeviceTrait, HostTrait, StreamTrait};
-use cpal::{FromSample, Sample, SampleFormat, SizedSample};
-use rtrb::{Consumer, Producer, RingBuffer};
+use cpal::{FromSample, SampleFormat, SizedSample};
 use tokio::sync::mpsc;
 
 use super::stream::LiveChunk;
 use crate::audio::{AudioError, StreamResampler};
+use callback::{RingInput, Rings};
+use pipeline::SendPipeline;
+
+mod callback;
+mod pipeline;
 
 /// What to capture and how to send it.
 #[derive(Debug, Clone)]
@@ -253,10 +256,6 @@ const POLL: Duration = Duration::from_millis(5);
 /// Chunks that may wait for the socket before the capture thread blocks
 /// (and, after RING_SECONDS more, frames are dropped and counted).
 const CHUNK_QUEUE: usize = 50;
-/// Capture notes the ring holds: the callback runs every few milliseconds
-/// and the capture thread takes them every POLL; a note that finds no room
-/// is skipped (the next one says as much).
-const MARK_QUEUE: usize = 64;
 
 /// Finds the device; returns once it is found (or not). The device opens
 /// and the capture begins when a [`Starter`] says so.
@@ -394,16 +393,10 @@ fn open_input(found: Found) -> Result<Input, MicError> {
         config,
         chosen,
     } = found;
-    let (producer, ring) = RingBuffer::new((config.sample_rate() * RING_SECONDS) as usize);
-    let (marks_out, marks) = RingBuffer::new(MARK_QUEUE);
     let dropped = Arc::new(AtomicU64::new(0));
+    let ring_frames = (config.sample_rate() * RING_SECONDS) as usize;
+    let (ring_in, rings) = callback::rings(ring_frames, dropped.clone());
     let (failures_out, failures) = std::sync::mpsc::channel();
-    let ring_in = RingInput {
-        ring: producer,
-        marks: marks_out,
-        pushed: 0,
-        dropped: dropped.clone(),
-    };
     let stream = open_stream(&device, &config, ring_in, failures_out)
         .map_err(device_error(format!("opening {}", chosen.device)))?;
     stream
@@ -411,10 +404,7 @@ fn open_input(found: Found) -> Result<Input, MicError> {
         .map_err(device_error(format!("starting {}", chosen.device)))?;
     Ok(Input {
         stream,
-        rings: Rings {
-            frames: ring,
-            marks,
-        },
+        rings,
         dropped,
         failures,
     })
@@ -462,282 +452,9 @@ fn open_stream(
     }
 }
 
-/// The capture thread's ends of the callback's rings.
-struct Rings {
-    frames: Consumer<f32>,
-    /// When the frames were captured, a note per callback.
-    marks: Consumer<CaptureMark>,
-}
-
-/// When the ring's frame `frame` (counted from the first frame pushed) was
-/// at the microphone.
-#[derive(Debug, Clone, Copy)]
-struct CaptureMark {
-    frame: u64,
-    at: Instant,
-}
-
-impl CaptureMark {
-    /// When frame `frame` (fractional) was at the microphone, counting on
-    /// from this note at the device's rate.
-    fn instant_of(&self, frame: f64, rate: u32) -> Instant {
-        let seconds = (frame - self.frame as f64) / rate as f64;
-        let offset = Duration::from_secs_f64(seconds.abs());
-        if seconds >= 0.0 {
-            self.at + offset
-        } else {
-            self.at.checked_sub(offset).unwrap_or(self.at)
-        }
-    }
-}
-
-/// What the audio callback owns: the rings it fills.
-struct RingInput {
-    ring: Producer<f32>,
-    marks: Producer<CaptureMark>,
-    /// Frames pushed into the ring so far.
-    pushed: u64,
-    dropped: Arc<AtomicU64>,
-}
-
-impl RingInput {
-    /// The audio callback's whole work: notes when the block's first frame
-    /// was captured (before its frames, so the capture thread never reads a
-    /// frame without its note), then pushes the frames.
-    fn push<T>(&mut self, data: &[T], channels: usize, info: &cpal::InputCallbackInfo)
-    where
-        T: Sample,
-        f32: FromSample<T>,
-    {
-        let stamp = info.timestamp();
-        let age = stamp.callback.duration_since(stamp.capture);
-        let now = Instant::now();
-        let mark = CaptureMark {
-            frame: self.pushed,
-            at: now.checked_sub(age).unwrap_or(now),
-        };
-        // A full note ring only loses precision: the last note still holds.
-        let _ = self.marks.push(mark);
-        self.pushed += push_mono(data, channels, &mut self.ring, &self.dropped);
-    }
-}
-
-/// Each frame mixed to mono (the mean of its channels, as WAV files are
-/// read) and pushed into the ring; a frame that finds the ring full is
-/// dropped and counted. Returns the frames pushed.
-fn push_mono<T>(data: &[T], channels: usize, ring: &mut Producer<f32>, dropped: &AtomicU64) -> u64
-where
-    T: Sample,
-    f32: FromSample<T>,
-{
-    let mut lost = 0;
-    let mut pushed = 0;
-    for frame in data.chunks_exact(channels) {
-        let sum: f32 = frame.iter().map(|&s| f32::from_sample(s)).sum();
-        if ring.push(sum / channels as f32).is_ok() {
-            pushed += 1;
-        } else {
-            lost += 1;
-        }
-    }
-    if lost > 0 {
-        dropped.fetch_add(lost, Ordering::Relaxed);
-    }
-    pushed
-}
-
-/// Device audio in, chunks at the send rate out (and into the recording).
-struct SendPipeline {
-    resampler: Option<StreamResampler>,
-    resampled: Vec<f32>,
-    /// How far the resampled audio trails the device's, seconds.
-    resampler_lag: f64,
-    chunk_samples: usize,
-    chunks: mpsc::Sender<LiveChunk>,
-    receiver_gone: bool,
-    recorder: Option<Recorder>,
-    device_rate: u32,
-    send_rate: u32,
-    /// The newest capture note taken from the callback.
-    mark: Option<CaptureMark>,
-    captured: u64,
-    sent: u64,
-}
-
-struct Recorder {
-    path: PathBuf,
-    writer: hound::WavWriter<std::io::BufWriter<std::fs::File>>,
-}
-
-impl SendPipeline {
-    fn new(
-        options: &MicOptions,
-        device_rate: u32,
-        chunks: mpsc::Sender<LiveChunk>,
-    ) -> Result<Self, MicError> {
-        let recorder = options
-            .record
-            .as_ref()
-            .map(|path| {
-                let spec = hound::WavSpec {
-                    channels: 1,
-                    sample_rate: options.send_rate,
-                    bits_per_sample: 32,
-                    sample_format: hound::SampleFormat::Float,
-                };
-                hound::WavWriter::create(path, spec)
-                    .map(|writer| Recorder {
-                        path: path.clone(),
-                        writer,
-                    })
-                    .map_err(|source| MicError::Record {
-                        path: path.clone(),
-                        source,
-                    })
-            })
-            .transpose()?;
-        let resampler = StreamResampler::new(device_rate, options.send_rate)?;
-        Ok(Self {
-            resampler_lag: resampler.lag().as_secs_f64(),
-            resampler: Some(resampler),
-            resampled: Vec::new(),
-            chunk_samples: (options.send_rate as f64 * CHUNK.as_secs_f64()).round() as usize,
-            chunks,
-            receiver_gone: false,
-            recorder,
-            device_rate,
-            send_rate: options.send_rate,
-            mark: None,
-            captured: 0,
-            sent: 0,
-        })
-    }
-
-    fn receiver_gone(&self) -> bool {
-        self.receiver_gone
-    }
-
-    /// Takes what the ring holds (never past `limit` device frames in all)
-    /// and sends every whole chunk; true once the limit is reached.
-    fn drain(&mut self, rings: &mut Rings, limit: Option<u64>) -> Result<bool, MicError> {
-        let ring = &mut rings.frames;
-        let room = limit.map_or(usize::MAX, |l| (l - self.captured) as usize);
-        let take = ring.slots().min(room);
-        // The notes of the frames taken were pushed before them.
-        while let Ok(mark) = rings.marks.pop() {
-            self.mark = Some(mark);
-        }
-        if take > 0 {
-            let read = ring.read_chunk(take).expect("`take` slots are filled");
-            let (first, second) = read.as_slices();
-            let resampler = self.resampler.as_mut().expect("open until finish");
-            resampler.push(first, &mut self.resampled);
-            resampler.push(second, &mut self.resampled);
-            read.commit_all();
-            self.captured += take as u64;
-        }
-        self.send_chunks(false)?;
-        Ok(limit.is_some_and(|l| self.captured >= l))
-    }
-
-    /// Sends every whole chunk resampled so far; with `all`, the last part too.
-    fn send_chunks(&mut self, all: bool) -> Result<(), MicError> {
-        let mut start = 0;
-        while self.resampled.len() - start >= self.chunk_samples
-            || (all && start < self.resampled.len())
-        {
-            let end = (start + self.chunk_samples).min(self.resampled.len());
-            let samples = self.resampled[start..end].to_vec();
-            start = end;
-            self.record(&samples)?;
-            let chunk = LiveChunk {
-                heard_at: self.heard_at(self.sent),
-                samples,
-            };
-            self.sent += chunk.samples.len() as u64;
-            if !self.receiver_gone && self.chunks.blocking_send(chunk).is_err() {
-                self.receiver_gone = true;
-            }
-        }
-        self.resampled.drain(..start);
-        Ok(())
-    }
-
-    /// When the sound of sent sample `sample` was at the microphone.
-    fn heard_at(&self, sample: u64) -> Instant {
-        let seconds = sample as f64 / self.send_rate as f64 - self.resampler_lag;
-        // Every frame comes after its note, so there is one by now.
-        self.mark.map_or_else(Instant::now, |mark| {
-            mark.instant_of(seconds * self.device_rate as f64, self.device_rate)
-        })
-    }
-
-    fn record(&mut self, chunk: &[f32]) -> Result<(), MicError> {
-        let Some(recorder) = self.recorder.as_mut() else {
-            return Ok(());
-        };
-        chunk
-            .iter()
-            .try_for_each(|&s| recorder.writer.write_sample(s))
-            .map_err(|source| MicError::Record {
-                path: recorder.path.clone(),
-                source,
-            })
-    }
-
-    /// Flushes the resampler's tail, sends it, closes the recording.
-    fn finish(mut self, dropped_frames: u64) -> Result<CaptureSummary, MicError> {
-        if let Some(resampler) = self.resampler.take() {
-            resampler.finish(&mut self.resampled);
-        }
-        self.send_chunks(true)?;
-        if let Some(recorder) = self.recorder.take() {
-            recorder
-                .writer
-                .finalize()
-                .map_err(|source| MicError::Record {
-                    path: recorder.path,
-                    source,
-                })?;
-        }
-        Ok(CaptureSummary {
-            seconds: self.captured as f64 / self.device_rate as f64,
-            samples_sent: self.sent,
-            dropped_frames,
-        })
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    #[test]
-    fn the_callback_mixes_to_mono_and_counts_what_a_full_ring_drops() {
-        let (mut producer, mut consumer) = RingBuffer::new(3);
-        let dropped = AtomicU64::new(0);
-        // Four stereo frames of i16 into a ring of three.
-        let data: [i16; 8] = [16384, 0, -16384, -16384, 32767, 32767, 0, 0];
-        assert_eq!(push_mono(&data, 2, &mut producer, &dropped), 3);
-        let mono: Vec<f32> = std::iter::from_fn(|| consumer.pop().ok()).collect();
-        assert_eq!(mono, vec![0.25, -0.5, 32767.0 / 32768.0]);
-        assert_eq!(dropped.load(Ordering::Relaxed), 1);
-    }
-
-    #[test]
-    fn a_capture_note_dates_the_frames_before_and_after_it_at_the_device_rate() {
-        let at = Instant::now() + Duration::from_secs(10);
-        let mark = CaptureMark { frame: 4800, at };
-        assert_eq!(mark.instant_of(4800.0, 48000), at);
-        assert_eq!(
-            mark.instant_of(9600.0, 48000),
-            at + Duration::from_millis(100)
-        );
-        assert_eq!(
-            mark.instant_of(2400.0, 48000),
-            at - Duration::from_millis(50)
-        );
-    }
 
     #[test]
     fn a_bad_send_rate_is_refused_before_any_device_is_opened() {
