@@ -13,6 +13,7 @@
 //! waited in the channel, so that the server can say where a frame's latency
 //! goes.
 
+use std::collections::VecDeque;
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::mpsc::{self, Receiver, RecvTimeoutError, Sender, TryRecvError};
@@ -263,8 +264,10 @@ struct Live {
     id: u64,
     session: Session,
     sink: Box<dyn Sink>,
-    /// Since when the session has had a step due (`Some` exactly while it has).
-    due_since: Option<Instant>,
+    /// When each of its due steps fell due, oldest first: the moment the
+    /// input that made it due was applied. Under load several wait at once,
+    /// each from its own input.
+    due_times: VecDeque<Instant>,
     /// The times of the step the last tick ran for it, for its next poses.
     stepped: Option<StepTimes>,
 }
@@ -374,7 +377,7 @@ impl WorkerLoop {
                     id,
                     session: *session,
                     sink,
-                    due_since: None,
+                    due_times: VecDeque::new(),
                     stepped: None,
                 });
                 return;
@@ -405,8 +408,9 @@ impl WorkerLoop {
     fn with<T>(&mut self, id: u64, f: impl FnOnce(&mut Session) -> T) -> Option<T> {
         let live = self.live.iter_mut().find(|l| l.id == id)?;
         let result = f(&mut live.session);
-        if live.due_since.is_none() && live.session.has_due_step() {
-            live.due_since = Some(Instant::now());
+        let due = live.session.due_steps();
+        if live.due_times.len() < due {
+            live.due_times.resize(due, Instant::now());
         }
         Some(result)
     }
@@ -443,20 +447,18 @@ impl WorkerLoop {
         self.after_end = after_end;
     }
 
-    /// A tick steps every session that had a step due: each keeps the
-    /// tick's times for the poses it completed (`after_end` as it was before
-    /// the tick), and stays due (since the same input) while it has more
-    /// steps to run.
+    /// A tick steps every session that had a step due, its oldest: each
+    /// keeps that step's due time and the tick's times for the poses it
+    /// completed (`after_end` as it was before the tick).
     fn stamp_stepped(&mut self, after_end: &[bool], tick_started: Instant, tick_ended: Instant) {
         for (live, &after_end) in self.live.iter_mut().zip(after_end) {
-            if let Some(due) = live.due_since {
+            if let Some(due) = live.due_times.pop_front() {
                 live.stepped = Some(StepTimes {
                     due,
                     tick_started,
                     tick_ended,
                     after_end,
                 });
-                live.due_since = live.session.has_due_step().then_some(due);
             }
         }
     }

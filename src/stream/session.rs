@@ -359,12 +359,8 @@ impl Session {
         }
         let bundle = &self.model.bundle;
         let t = self.next_step;
-        let due = match self.total_steps() {
-            Some(total) => t < total,
-            None => t + bundle.step_reach() < self.frames,
-        };
         let window_end = (t + bundle.future + 1).min(self.frames);
-        due.then(|| t.saturating_sub(bundle.past)..window_end)
+        (self.due_steps() > 0).then(|| t.saturating_sub(bundle.past)..window_end)
     }
 
     /// Appends the feature rows of the frames the due step needs that are
@@ -520,6 +516,16 @@ impl Session {
         self.due_step_frames().is_some()
     }
 
+    /// How many steps the input so far makes due, from the next one on: those
+    /// whose window's frames all exist, or after the end every step left.
+    pub fn due_steps(&self) -> usize {
+        let runnable = match self.total_steps() {
+            Some(total) => total,
+            None => self.frames.saturating_sub(self.model.bundle.step_reach()),
+        };
+        runnable.saturating_sub(self.next_step)
+    }
+
     pub fn summary(&self) -> Summary {
         Summary {
             frames: self.emitted,
@@ -570,6 +576,24 @@ mod tests {
         poses
             .iter()
             .all(|p| p.rotations.iter().chain(&p.root).all(|v| v.is_finite()))
+    }
+
+    #[test]
+    fn every_step_the_input_makes_due_is_counted_until_it_runs() {
+        let mut session = session(false);
+        assert_eq!(session.due_steps(), 0);
+        session.push_audio(&tone(2.0, 0.3)).unwrap();
+        let reach = model().bundle.step_reach();
+        assert!(session.frames > reach + 1);
+        assert_eq!(session.due_steps(), session.frames - reach);
+        let mut inference = model().inference().unwrap();
+        let stepped = Batcher::default()
+            .tick(&mut [&mut session], &mut inference)
+            .unwrap();
+        assert_eq!(stepped, 1);
+        assert_eq!(session.due_steps(), session.frames - reach - 1);
+        session.finish().unwrap();
+        assert_eq!(session.due_steps(), session.total_steps().unwrap() - 1);
     }
 
     #[test]
