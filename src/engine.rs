@@ -192,6 +192,7 @@ impl Engine {
             id,
             commands,
             latency_frames: self.model.bundle.latency_frames(),
+            latency_ms: self.model.bundle.latency_ms(),
             fps: self.model.bundle.fps,
         })
     }
@@ -215,6 +216,7 @@ pub struct SessionHandle {
     id: u64,
     commands: Sender<Command>,
     latency_frames: usize,
+    latency_ms: f64,
     fps: f64,
 }
 
@@ -226,6 +228,11 @@ impl SessionHandle {
     /// See `Session::latency_frames`.
     pub fn latency_frames(&self) -> usize {
         self.latency_frames
+    }
+
+    /// The same in milliseconds.
+    pub fn latency_ms(&self) -> f64 {
+        self.latency_ms
     }
 
     /// Poses per second.

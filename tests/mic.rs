@@ -313,7 +313,7 @@ async fn the_microphone_captures_the_speech_at_its_rate_and_level_and_gets_its_p
     // capture, the 20 ms chunks and the server add a little more.
     let heard = heard_p50_ms(&said);
     let bundle = Bundle::load(Path::new("models/default")).unwrap();
-    let model = 1000.0 * bundle.latency_frames() as f64 / bundle.fps;
+    let model = bundle.latency_ms();
     assert!(
         (model..model + 500.0).contains(&heard),
         "a sound's pose came {heard} ms after it; the model's latency is {model} ms\n{said}"

@@ -69,6 +69,7 @@ async fn each_session_gets_the_model_it_names_and_its_latency() {
         let model = model(name);
         assert_eq!(ready["model"], name);
         assert_eq!(ready["latency_frames"], model.bundle.latency_frames());
+        assert_eq!(ready["latency_ms"], model.bundle.latency_ms());
         assert_eq!(transcript.closed, Closed::Code(1000));
         assert_eq!(transcript.pose_lines(), offline(&model), "model {name}");
     }
@@ -93,6 +94,7 @@ async fn the_model_description_lists_every_model_the_default_first() {
     for entry in listed {
         let bundle = &model(entry["name"].as_str().unwrap()).bundle;
         assert_eq!(entry["latency_frames"], bundle.latency_frames());
+        assert_eq!(entry["latency_ms"], bundle.latency_ms());
         assert_eq!(
             entry["window"],
             json!({"past": bundle.past, "future": bundle.future})

@@ -85,6 +85,7 @@ async fn a_session_gives_exactly_what_generate_gives() {
     assert_eq!(ready["type"], "ready");
     assert_eq!(ready["protocol"], "recell.v1");
     assert_eq!(ready["latency_frames"], 34);
+    assert_eq!(ready["latency_ms"], 1000.0 * 34.0 / 30.0);
     assert_eq!(ready["skeleton"]["joints"].as_array().unwrap().len(), 83);
     // The later half of the words first, the rest in the middle of the audio.
     client
@@ -685,6 +686,7 @@ async fn http_endpoints() {
     let model: Value = serde_json::from_str(&body).unwrap();
     assert_eq!(model["name"], "default");
     assert_eq!(model["latency_frames"], 34);
+    assert_eq!(model["latency_ms"], 1000.0 * 34.0 / 30.0);
     assert_eq!(model["window"], json!({"past": 30, "future": 30}));
     assert_eq!(
         model["smoothing"],

@@ -234,6 +234,11 @@ impl Bundle {
         self.lookahead_frames() + mfcc_reach.div_ceil(self.audio.hop_length)
     }
 
+    /// `latency_frames` in milliseconds.
+    pub fn latency_ms(&self) -> f64 {
+        1000.0 * self.latency_frames() as f64 / self.fps
+    }
+
     pub fn graph_path(&self, spec: &GraphSpec) -> PathBuf {
         self.dir.join(&spec.file)
     }

@@ -215,7 +215,7 @@ fn describe(name: &str, model: &Model, targets: &Targets, skeleton: &Value) -> V
         "protocol": PROTOCOL,
         "fps": bundle.fps,
         "latency_frames": bundle.latency_frames(),
-        "latency_ms": 1000.0 * bundle.latency_frames() as f64 / bundle.fps,
+        "latency_ms": bundle.latency_ms(),
         "window": {"past": bundle.past, "future": bundle.future},
         "smoothing": {
             "window": bundle.smoothing.window,

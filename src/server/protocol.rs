@@ -335,7 +335,7 @@ pub fn ready_json(
         "model": model,
         "fps": handle.fps(),
         "latency_frames": handle.latency_frames(),
-        "latency_ms": 1000.0 * handle.latency_frames() as f64 / handle.fps(),
+        "latency_ms": handle.latency_ms(),
         "sample_rate": start.sample_rate,
         "pose_format": start.pose_format,
         "rotation": start.rotation,
