@@ -1,20 +1,21 @@
 //! Streams of speech becoming poses, with no sockets, threads or clocks:
-//! [`Session`] is one stream's state machine, [`Batcher`] runs the due work of
-//! many sessions as batches, [`Pose`] is an output frame. Offline generation
+//! [`Session`] is one stream's state machine (its options, limits, warnings
+//! and errors are in `terms`), [`Batcher`] runs the due work of many sessions
+//! as batches, [`Pose`] is an output frame. Offline generation
 //! ([`generate`]) is a session fed a whole recording at once and run to the
 //! end, so a live stream with any chunking gives exactly its output.
 
 pub mod batch;
 pub mod pose;
 pub mod session;
+pub mod terms;
 
 use std::sync::Arc;
 
 pub use batch::Batcher;
 pub use pose::{Pose, RotationFormat};
-pub use session::{
-    Session, SessionError, SessionLimits, SessionOptions, Summary, Warning, WarningCode,
-};
+pub use session::Session;
+pub use terms::{SessionError, SessionLimits, SessionOptions, Summary, Warning, WarningCode};
 
 use crate::audio::{AudioError, Pcm};
 use crate::model::{Model, ModelError};
