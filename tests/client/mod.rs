@@ -1,17 +1,18 @@
 //! Test side of the server tests: a server on 127.0.0.1:0 that the test
 //! stops, a tokio-tungstenite client that records everything it receives,
-//! a bare HTTP GET, and audio helpers.
+//! a bare HTTP GET, audio helpers, and the default model's server that most
+//! tests start.
 
 // Each test crate that includes this module uses a part of it.
 #![allow(dead_code)]
 
 use std::net::SocketAddr;
 use std::path::Path;
-use std::sync::Arc;
+use std::sync::{Arc, OnceLock};
 use std::time::Duration;
 
 use futures_util::{SinkExt, StreamExt};
-use serde_json::Value;
+use serde_json::{Value, json};
 use tokio::io::{AsyncReadExt, AsyncWriteExt};
 use tokio::net::TcpStream;
 use tokio::sync::oneshot;
@@ -21,8 +22,10 @@ use tokio_tungstenite::tungstenite::client::IntoClientRequest;
 use tokio_tungstenite::tungstenite::{self, Message};
 use tokio_tungstenite::{MaybeTlsStream, WebSocketStream};
 
+use recell::audio::Pcm;
 use recell::model::Model;
-use recell::server::{self, NamedModel, ServerConfig};
+use recell::server::{NamedModel, ServerConfig};
+use recell::stream::{RotationFormat, generate};
 
 pub struct TestServer {
     pub addr: SocketAddr,
@@ -41,7 +44,7 @@ impl TestServer {
         let listener = tokio::net::TcpListener::bind("127.0.0.1:0").await.unwrap();
         let addr = listener.local_addr().unwrap();
         let (shutdown, signal) = oneshot::channel::<()>();
-        let task = tokio::spawn(server::run(config, models, listener, async {
+        let task = tokio::spawn(recell::server::run(config, models, listener, async {
             let _ = signal.await;
         }));
         TestServer {
@@ -451,5 +454,68 @@ impl Drop for ServerProcess {
     fn drop(&mut self) {
         let _ = self.child.kill();
         let _ = self.child.wait();
+    }
+}
+
+/// The default model, loaded once per test binary, planned for the batch
+/// sizes the tests' servers use.
+pub fn default_model() -> Arc<Model> {
+    static MODEL: OnceLock<Arc<Model>> = OnceLock::new();
+    MODEL
+        .get_or_init(|| {
+            Arc::new(Model::load(Path::new("models/default"), &[1, 8, 32, 128]).unwrap())
+        })
+        .clone()
+}
+
+/// The JSON pose lines that offline generation with the default model gives
+/// a recording without a transcript.
+pub fn offline_lines(pcm: &Pcm) -> Vec<String> {
+    let generation = generate(
+        &default_model(),
+        pcm,
+        None,
+        RotationFormat::EulerZxyDeg,
+        None,
+    );
+    generation
+        .unwrap()
+        .poses
+        .iter()
+        .map(|p| p.to_json())
+        .collect()
+}
+
+/// A server of the default model in this process, beside the other tests'
+/// servers: its CPU time is theirs too, so admission by measured load is off
+/// unless a test sets it.
+pub async fn server(flags: &[&str]) -> TestServer {
+    let mut flags = flags.to_vec();
+    if !flags.contains(&"--max-cpu-load") {
+        flags.extend(["--max-cpu-load", "0"]);
+    }
+    let config = ServerConfig::from_flags(flags).unwrap();
+    TestServer::start(config, default_model()).await
+}
+
+/// A start for 16-bit mono audio at 48 kHz without a transcript.
+pub fn no_transcript() -> Value {
+    json!({"type": "start", "sample_rate": 48000, "encoding": "pcm_s16le"})
+}
+
+/// Equal line lists; on failure says where they part, without printing
+/// thousands of numbers.
+pub fn assert_same_lines(actual: &[String], expected: &[String]) {
+    let short = |line: Option<&String>| line.map(|l| l.chars().take(160).collect::<String>());
+    if let Some(at) =
+        (0..actual.len().max(expected.len())).find(|&i| actual.get(i) != expected.get(i))
+    {
+        panic!(
+            "{} lines, {} expected; first difference at line {at}:\n  got      {:?}\n  expected {:?}",
+            actual.len(),
+            expected.len(),
+            short(actual.get(at)),
+            short(expected.get(at))
+        );
     }
 }
