@@ -57,6 +57,10 @@ class TrainConfig:
     no_transcript_share: float = 0.3  # sub-sequences trained with the text columns and the flag zeroed
     difference_loss_weight: float = 0.6
     feedback_noise: float = 0.0  # std of Gaussian noise on the fed-back latent while training
+    # Per sub-sequence, a constant offset on MFCC 1.. (not the level, c0), Gaussian with this std in
+    # units of each coefficient's spread: a microphone's or room's colouring of the voice adds a
+    # constant to the cepstrum, so the model learns not to rely on the corpus's voices' timbre.
+    channel_augmentation: float = 0.0
     learning_rate: float = 1e-3
     threads: int = 2
     selection_frames: int = 300  # frames of each held-out clip run freely after every epoch
@@ -154,6 +158,7 @@ class Run:
             "torch_rng": torch.get_rng_state(),
             "numpy_rng": self.rng.bit_generator.state,
             "seconds": self.seconds_before + time.time() - self.started,
+            "data_manifest": self.corpus.manifest,  # what `--ae-from` checks a later run's data against
         }
         temporary = self.checkpoint_path.with_suffix(".tmp")
         torch.save(state, temporary)
@@ -177,19 +182,22 @@ class Run:
         print(f"resuming {self.out} at {self.stage} epoch {self.epoch}", flush=True)
 
     def take_auto_encoder(self, source: Path) -> None:
-        """Starts ReCell from the trained auto-encoder of `source`, a run on the same data (its
-        arrays' manifest equals this corpus's, so the codec and the latents are the same): this
-        run skips its own auto-encoder epochs. A run resumed past its start keeps what it has."""
+        """Starts ReCell from the trained auto-encoder of `source`, a run on the same data (the corpus
+        manifest its checkpoint records equals this corpus's, so the codec and the latents are the
+        same): this run skips its own auto-encoder epochs. A run resumed past its start keeps what it has."""
         if (self.stage, self.epoch) != ("ae", 0):
             return
-        manifest = source / "arrays" / "manifest.json"
         try:
-            same_data = json.loads(manifest.read_text()) == self.corpus.manifest
             state = torch.load(source / "checkpoint.pt", weights_only=False)
-        except (OSError, json.JSONDecodeError) as error:
+        except OSError as error:
             raise DataError(f"--ae-from {source}: not a training run ({error})") from error
-        if not same_data:
-            raise DataError(f"--ae-from {source}: trained on other data ({manifest} differs from this corpus's)")
+        if "data_manifest" not in state:
+            raise DataError(f"--ae-from {source}: its checkpoint does not say what data it was trained on")
+        if state["data_manifest"] != self.corpus.manifest:
+            raise DataError(
+                f"--ae-from {source}: trained on other data (its corpus's manifest differs from "
+                f"{self.corpus.root / 'manifest.json'})"
+            )
         if state["stage"] == "ae":
             raise DataError(f"--ae-from {source}: its auto-encoder is still training (epoch {state['epoch']})")
         self.ae.load_state_dict(state["ae"])
@@ -272,17 +280,27 @@ class Run:
             starts += [(len(features) - 1, s) for s in range(0, count - length + 1, self.config.stride)]
         return features, latents, starts, np.array(starts, dtype=np.int64).reshape(-1, 2)
 
-    def batch(self, features, latents, chosen: np.ndarray, drop_text: bool):
+    def batch(self, features, latents, chosen: np.ndarray, augment: bool):
+        """Features, target latents and the latent before each of a batch of sub-sequences; `augment`
+        (training) drops the transcript of `no_transcript_share` of them and colours their voices."""
         length = self.config.sequence
         window = length + self.recell.window - 1
         x = torch.stack([features[c][s : s + window] for c, s in chosen])
         target = torch.stack([latents[c][s : s + length] for c, s in chosen])
         previous = torch.stack([latents[c][s - 1] if s > 0 else torch.zeros(self.config.latent) for c, s in chosen])
-        if drop_text:
+        if augment:
             no_text = torch.from_numpy(self.rng.random(len(chosen)) < self.config.no_transcript_share)
             text = slice(self.corpus.mfcc_columns, self.feature_width)
             x[no_text, :, text] = 0.0
+            if self.config.channel_augmentation:  # no draws when off: earlier runs' draws stay as they were
+                x[:, :, 1 : self.corpus.mfcc_columns] += self.channel_offsets(len(chosen))
         return x, target, previous
+
+    def channel_offsets(self, count: int) -> torch.Tensor:
+        """(count, 1, mfcc - 1): a constant offset of MFCC 1.. per sub-sequence (`channel_augmentation`)."""
+        spread = torch.from_numpy(self.mfcc_std[1:].astype(np.float32))
+        draws = torch.from_numpy(self.rng.standard_normal((count, 1, len(spread))).astype(np.float32))
+        return self.config.channel_augmentation * spread * draws
 
     def rollout(self, x, target, previous, training: bool) -> torch.Tensor:
         """Predicted latents of a batch of sub-sequences, fed back step by step."""
@@ -323,7 +341,7 @@ class Run:
             chunks = np.array_split(order, max(1, len(order) // self.config.recell_batch))
             bar = tqdm(chunks, desc=f"recell {self.epoch + 1}/{self.config.recell_epochs}", leave=False)
             for chunk in bar:
-                x, target, previous = self.batch(features, latents, starts[chunk], drop_text=True)
+                x, target, previous = self.batch(features, latents, starts[chunk], augment=True)
                 loss = self.loss(self.rollout(x, target, previous, training=True), target)
                 self.recell_optimizer.zero_grad()
                 loss.backward()
@@ -347,7 +365,7 @@ class Run:
         self.recell.eval()
         losses = []
         for chunk in np.array_split(starts, max(1, len(starts) // 256)):
-            x, target, previous = self.batch(features, latents, chunk, drop_text=False)
+            x, target, previous = self.batch(features, latents, chunk, augment=False)
             losses.append(float(self.loss(self.rollout(x, target, previous, training=False), target)) * len(chunk))
         return sum(losses) / len(starts)
 
@@ -448,7 +466,8 @@ def plot_losses(out: Path) -> None:
         ax.set_title(title, fontsize=9)
         ax.set_xlabel("epoch")
         ax.set_yscale("log")
-        ax.legend(fontsize=8)
+        if ax.lines:  # a run that took its auto-encoder from another has no auto-encoder epochs
+            ax.legend(fontsize=8)
     checked = [r for r in records if r["stage"] == "recell" and "free_mse" in r]
     if checked:
         epochs = [r["epoch"] for r in checked]

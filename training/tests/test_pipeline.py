@@ -13,6 +13,7 @@ import numpy as np
 import onnx
 import onnxruntime
 import pytest
+import torch
 
 from recell_train import data as data_module
 from recell_train import recell
@@ -22,7 +23,7 @@ from recell_train.evaluate import main as evaluate_main
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
 from recell_train.infer import main as infer_main
 from recell_train.reference import Trained, generate
-from recell_train.train import add_transcript_flag, model_input
+from recell_train.train import Run, TrainConfig, add_transcript_flag, model_input
 from recell_train.train import main as train_main
 
 TINY = ["ae_epochs=1", "recell_epochs=2", "zeroing_epochs=1", "recell_batch=32", "sequences_per_epoch=256"]
@@ -78,18 +79,22 @@ def test_a_run_can_start_from_another_runs_auto_encoder(run, tmp_path):
     train_main(["--data", str(run / "arrays"), "--out", str(out), "--ae-from", str(run), "--set", *TINY])
     records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     assert [(r["stage"], r["epoch"]) for r in records] == [("recell", 1), ("recell", 2)]
-    first, second = Trained.load(run / "weights.pt"), Trained.load(out / "weights.pt")
-    for name, value in first.ae.state_dict().items():
-        assert np.array_equal(value.numpy(), second.ae.state_dict()[name].numpy()), name
-    assert second.weights["provenance"]["selected_ae_epoch"] == first.weights["provenance"]["selected_ae_epoch"]
+    # A run given the arrays themselves (no arrays/ of its own) hands its auto-encoder on too.
+    third = tmp_path / "from-the-recell-only-run"
+    train_main(["--data", str(run / "arrays"), "--out", str(third), "--ae-from", str(out), "--set", *TINY])
+    first = Trained.load(run / "weights.pt")
+    for later in (Trained.load(out / "weights.pt"), Trained.load(third / "weights.pt")):
+        for name, value in first.ae.state_dict().items():
+            assert np.array_equal(value.numpy(), later.ae.state_dict()[name].numpy()), name
+        assert later.weights["provenance"]["selected_ae_epoch"] == first.weights["provenance"]["selected_ae_epoch"]
 
 
 def test_an_auto_encoder_from_other_data_is_refused(run, tiny_corpus, tmp_path):
     other = tmp_path / "other-run"
     shutil.copytree(run, other)
-    manifest = json.loads((other / "arrays" / "manifest.json").read_text())
-    manifest["fps"] = 25
-    (other / "arrays" / "manifest.json").write_text(json.dumps(manifest))
+    state = torch.load(other / "checkpoint.pt", weights_only=False)
+    state["data_manifest"]["fps"] = 25
+    torch.save(state, other / "checkpoint.pt")
     with pytest.raises(SystemExit, match="trained on other data"):
         train_main(["--data", str(run / "arrays"), "--out", str(tmp_path / "new"), "--ae-from", str(other)])
 
@@ -178,6 +183,24 @@ def test_clips_without_a_transcript_train_with_the_flag_cleared(run, tiny_corpus
         flag = model_input(clip, corpus.mfcc_columns)[:, -1]
         assert np.all(flag == (1.0 if transcribed else 0.0)), clip.name
     assert {bool(clip.speech[:, corpus.mfcc_columns :].any()) for clip in corpus.clips} == {True, False}
+
+
+def test_channel_augmentation_colours_each_training_sub_sequence_with_one_constant_offset(run, tmp_path):
+    """`channel_augmentation` adds to MFCC 1.. a constant per sub-sequence (a microphone's colouring
+    of the voice); the level (c0), the text columns and validation batches are left as they are."""
+    corpus = data_module.load(run / "arrays")
+    columns = corpus.mfcc_columns
+    training = Run(tmp_path, corpus, TrainConfig(channel_augmentation=0.5, no_transcript_share=0.0))
+    features, latents, _, starts = training.sequences("trn")
+    chosen = starts[:64]
+    plain, _, _ = training.batch(features, latents, chosen, augment=False)
+    coloured, _, _ = training.batch(features, latents, chosen, augment=True)
+    offsets = (coloured - plain).numpy()
+    assert np.all(offsets[:, :, 0] == 0.0) and np.all(offsets[:, :, columns:] == 0.0)
+    assert np.allclose(offsets, offsets[:, :1], atol=1e-4), "one offset for all frames of a sub-sequence"
+    spread = offsets[:, 0, 1:columns] / training.mfcc_std[1:]
+    assert 0.4 < spread.std() < 0.6
+    assert not np.allclose(offsets[0], offsets[1]), "each sub-sequence draws its own"
 
 
 def test_missing_clip_files_are_named(tiny_corpus, tmp_path):
