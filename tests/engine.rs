@@ -2,12 +2,12 @@
 //! equal offline generation of its input, whoever joins or leaves meanwhile.
 
 use std::path::Path;
-use std::sync::Arc;
 use std::sync::mpsc::{self, Receiver};
+use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 use recell::audio::{Pcm, read_wav};
-use recell::engine::{Engine, Event, SessionFailure};
+use recell::engine::{BatchPolicy, Engine, EngineOptions, Event, SessionFailure, TickObserver};
 use recell::model::Model;
 use recell::stream::{Pose, RotationFormat, SessionError, SessionOptions, generate};
 
@@ -126,5 +126,67 @@ fn a_session_ended_before_any_frame_still_gets_its_end() {
     match events.recv_timeout(Duration::from_secs(30)).unwrap() {
         Event::End(summary) => assert_eq!(summary.frames, 0),
         other => panic!("expected the end, got {other:?}"),
+    }
+}
+
+/// The size of every tick.
+#[derive(Default)]
+struct TickSizes(Mutex<Vec<usize>>);
+
+impl TickObserver for TickSizes {
+    fn tick(&self, steps: usize, _duration: Duration) {
+        self.0.lock().unwrap().push(steps);
+    }
+}
+
+#[test]
+fn a_tick_steps_at_most_max_batch_sessions_and_each_still_equals_offline() {
+    let model = model();
+    let mary = recording(24000);
+    // Five different inputs, each given whole at once: all their steps are
+    // due together, more than a tick may take.
+    let inputs: Vec<Pcm> = (0..5)
+        .map(|k| Pcm {
+            sample_rate: 24000,
+            samples: mary.samples[k * 7000..k * 7000 + 48000].to_vec(),
+        })
+        .collect();
+    let offline: Vec<Vec<Pose>> = inputs
+        .iter()
+        .map(|pcm| {
+            generate(&model, pcm, None, RotationFormat::default(), None)
+                .unwrap()
+                .poses
+        })
+        .collect();
+    for max_batch in [1, 3] {
+        let sizes = Arc::new(TickSizes::default());
+        let options = EngineOptions {
+            threads: 1,
+            batching: BatchPolicy {
+                max_batch,
+                window: Duration::from_millis(20),
+            },
+            observer: sizes.clone(),
+        };
+        let engine = Engine::with_options(model.clone(), options).unwrap();
+        let sessions: Vec<_> = inputs
+            .iter()
+            .map(|pcm| {
+                let (sink, events) = mpsc::channel();
+                let handle = engine
+                    .open(SessionOptions::new(pcm.sample_rate, false), sink)
+                    .unwrap();
+                handle.push_audio(pcm.samples.clone());
+                handle.finish();
+                (handle, events)
+            })
+            .collect();
+        for ((_, events), alone) in sessions.iter().zip(&offline) {
+            assert!(collect(events) == *alone, "max batch {max_batch}");
+        }
+        let sizes = sizes.0.lock().unwrap();
+        assert!(sizes.iter().all(|&n| n <= max_batch), "{sizes:?}");
+        assert!(sizes.iter().filter(|&&n| n == max_batch).count() > 10);
     }
 }

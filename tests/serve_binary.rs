@@ -85,6 +85,38 @@ fn a_cpu_limit_outside_zero_to_one_is_refused() {
 }
 
 #[test]
+fn batching_limits_are_checked_at_their_edges() {
+    let check = |flag: &str| {
+        let output = Command::new(BINARY)
+            .args(["serve", "--check", flag])
+            .output()
+            .unwrap();
+        (
+            output.status.success(),
+            String::from_utf8(output.stderr).unwrap(),
+        )
+    };
+    for accepted in [
+        "--max-batch=1",
+        "--batch-window-ms=0",
+        "--batch-window-ms=1000",
+    ] {
+        let (ok, said) = check(accepted);
+        assert!(ok, "{accepted}: {said}");
+    }
+    let (ok, said) = check("--max-batch=0");
+    assert!(
+        !ok && said.contains("--max-batch must be at least 1"),
+        "{said}"
+    );
+    let (ok, said) = check("--batch-window-ms=1000.5");
+    assert!(
+        !ok && said.contains("--batch-window-ms 1000.5 must lie within 0..=1000"),
+        "{said}"
+    );
+}
+
+#[test]
 fn serve_check_loads_the_target_rigs_and_refuses_bad_ones() {
     let check = |args: &[&str]| {
         let mut all = vec!["serve", "--check"];

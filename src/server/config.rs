@@ -10,6 +10,7 @@ use clap::{Args, ValueEnum};
 
 use super::models::BundleDir;
 use super::targets::TargetFile;
+use crate::engine::BatchPolicy;
 
 #[derive(Debug, Clone, Args)]
 pub struct ServerConfig {
@@ -36,9 +37,15 @@ pub struct ServerConfig {
     /// Inference threads; each batches the steps of its sessions.
     #[arg(long, env = "RECELL_ENGINE_THREADS", default_value_t = 1)]
     pub engine_threads: usize,
-    /// Milliseconds a due step may wait for other sessions' steps to join
-    /// its batch (more sessions per core for a little latency; 0: none).
-    #[arg(long, env = "RECELL_BATCH_WINDOW_MS", default_value_t = 0.0)]
+    /// The most sessions one engine tick steps (those waiting longest), and
+    /// the batch a due step may wait for. 8 fills a tile of tract's AVX2
+    /// kernel; benches/BENCHMARKS.md says how to choose it for a CPU.
+    #[arg(long, env = "RECELL_MAX_BATCH", default_value_t = BatchPolicy::default().max_batch)]
+    pub max_batch: usize,
+    /// Milliseconds a due step may wait for other sessions' steps to fill
+    /// its batch; it waits only when steps fall due fast enough to fill it
+    /// in time, so a lightly loaded server steps at once (0: never wait).
+    #[arg(long, env = "RECELL_BATCH_WINDOW_MS", default_value_t = default_batch_window_ms())]
     pub batch_window_ms: f64,
     /// API keys that may open sessions (comma-separated). None: no key is
     /// asked for. Clients send `Authorization: Bearer KEY`, or `?token=KEY`
@@ -241,8 +248,11 @@ impl ServerConfig {
         <Flags as clap::Parser>::try_parse_from(flags).map(|f| f.config)
     }
 
-    pub fn batch_window(&self) -> Duration {
-        Duration::from_secs_f64(self.batch_window_ms / 1000.0)
+    pub fn batching(&self) -> BatchPolicy {
+        BatchPolicy {
+            max_batch: self.max_batch,
+            window: Duration::from_secs_f64(self.batch_window_ms / 1000.0),
+        }
     }
 
     pub fn grace(&self) -> Duration {
@@ -252,6 +262,9 @@ impl ServerConfig {
     pub fn check(&self) -> Result<(), String> {
         if self.engine_threads == 0 {
             return Err("--engine-threads must be at least 1".into());
+        }
+        if self.max_batch == 0 {
+            return Err("--max-batch must be at least 1".into());
         }
         if !(0.0..=1000.0).contains(&self.batch_window_ms) {
             return Err(format!(
@@ -264,6 +277,10 @@ impl ServerConfig {
         }
         self.limits.check()
     }
+}
+
+fn default_batch_window_ms() -> f64 {
+    BatchPolicy::default().window.as_secs_f64() * 1000.0
 }
 
 fn positive_seconds(text: &str) -> Result<f64, String> {

@@ -85,7 +85,7 @@ pub async fn run(
     let metrics = Arc::new(Metrics::new());
     let options = EngineOptions {
         threads: config.engine_threads,
-        batch_window: config.batch_window(),
+        batching: config.batching(),
         observer: metrics.clone(),
     };
     let models = Models::start(models, &config, &options)?;

@@ -7,7 +7,8 @@
 //! travel over one channel per thread, so each session's input is applied in
 //! the order it was sent; a thread applies every waiting command before each
 //! batch, so a batch holds every session whose step is due at that moment.
-//! The engine is runtime-agnostic: a sink may feed a tokio channel, a std
+//! Which due steps a tick takes, and when, is the batching policy's
+//! ([`schedule`]). The engine is runtime-agnostic: a sink may feed a tokio channel, a std
 //! channel or a file. Each pose comes with the moments its step passed
 //! through the thread ([`StepTimes`]), and the observer hears how long input
 //! waited in the channel, so that the server can say where a frame's latency
@@ -24,6 +25,11 @@ use crate::audio::AudioError;
 use crate::model::{Inference, Model, ModelError};
 use crate::stream::{Batcher, Pose, Session, SessionError, SessionOptions, Summary, Warning};
 use crate::text::WordSpan;
+
+mod schedule;
+
+pub use schedule::BatchPolicy;
+use schedule::{DueRate, DueStep, Next, Queue};
 
 /// What a session produces, in order; `End` or `Failed` is its last event.
 #[derive(Debug, Clone, PartialEq)]
@@ -104,12 +110,8 @@ enum Command {
 pub struct EngineOptions {
     /// Inference threads (at least one); sessions are spread over them.
     pub threads: usize,
-    /// How long a due step may wait for other sessions' steps to join its
-    /// batch, when not every session is due. Steps of real-time streams
-    /// fall due one by one; a batch of many costs far less per step than
-    /// many batches of one (benches/BENCHMARKS.md), so a few milliseconds
-    /// of waiting buys capacity. Zero: step as soon as anything is due.
-    pub batch_window: Duration,
+    /// How each thread batches the steps of its sessions.
+    pub batching: BatchPolicy,
     pub observer: Arc<dyn TickObserver>,
 }
 
@@ -117,7 +119,7 @@ impl Default for EngineOptions {
     fn default() -> Self {
         Self {
             threads: 1,
-            batch_window: Duration::ZERO,
+            batching: BatchPolicy::default(),
             observer: Arc::new(()),
         }
     }
@@ -285,11 +287,13 @@ struct WorkerLoop {
     inbox: Receiver<Command>,
     live: Vec<Live>,
     batcher: Batcher,
-    /// Per live session, whether its due step is one only `end` made due
-    /// (kept between ticks to spare an allocation).
-    after_end: Vec<bool>,
+    /// Per live session, its due step, and whether this tick takes it (kept
+    /// between ticks to spare allocations).
+    due: Vec<Option<DueStep>>,
+    chosen: Vec<bool>,
+    due_rate: DueRate,
     observer: Arc<dyn TickObserver>,
-    batch_window: Duration,
+    batching: BatchPolicy,
     open: bool,
 }
 
@@ -307,45 +311,59 @@ impl WorkerLoop {
             inbox,
             live: Vec::new(),
             batcher: Batcher::default(),
-            after_end: Vec::new(),
+            due: Vec::new(),
+            chosen: Vec::new(),
+            due_rate: DueRate::new(Instant::now()),
             observer: options.observer.clone(),
-            batch_window: options.batch_window,
+            batching: options.batching,
             open: true,
         }
     }
 
     /// Applies commands and runs batches: idle, it waits for a command;
-    /// with steps due, it gathers for up to the batch window (unless every
-    /// session is due already), then runs one batch.
+    /// with steps due, it gathers input while the policy says so, then runs
+    /// one batch.
     fn run(mut self) {
-        let mut gathering_since = None;
         while self.open || !self.live.is_empty() {
-            let due = self
-                .live
-                .iter()
-                .filter(|l| l.session.has_due_step())
-                .count();
-            if due == 0 {
+            let now = Instant::now();
+            let Some(queue) = self.queue(now) else {
                 if !self.open {
                     break;
                 }
-                gathering_since = None;
                 self.apply_commands(Wait::Forever);
                 // Input alone can finish a session (an end with no frame to
                 // compute) or raise warnings.
                 self.deliver();
                 continue;
-            }
-            let deadline = *gathering_since.get_or_insert_with(Instant::now) + self.batch_window;
-            if due < self.live.len() && self.open && Instant::now() < deadline {
-                self.apply_commands(Wait::Until(deadline));
+            };
+            if let Next::Gather(until) = self.batching.next(&queue, now) {
+                self.apply_commands(Wait::Until(until));
                 continue;
             }
             self.apply_commands(Wait::No);
             self.step_batch();
             self.deliver();
-            gathering_since = None;
         }
+    }
+
+    /// The due steps as the policy sees them; none when no step is due.
+    fn queue(&mut self, now: Instant) -> Option<Queue> {
+        let steps = self.live.iter().filter_map(|live| due_step(live, now));
+        let (due, oldest) = steps.fold(
+            (0, None),
+            |(due, oldest): (usize, Option<Instant>), step| {
+                (
+                    due + 1,
+                    Some(oldest.map_or(step.since, |o| o.min(step.since))),
+                )
+            },
+        );
+        Some(Queue {
+            due,
+            oldest: oldest?,
+            more_can_join: self.open && due < self.live.len(),
+            rate: self.due_rate.per_second(now),
+        })
     }
 
     /// Applies every waiting command, first waiting for one as `wait` says.
@@ -417,7 +435,9 @@ impl WorkerLoop {
         let result = f(&mut live.session);
         let due = live.session.due_steps();
         if live.due_times.len() < due {
-            live.due_times.resize(due, Instant::now());
+            let now = Instant::now();
+            self.due_rate.note(due - live.due_times.len(), now);
+            live.due_times.resize(due, now);
         }
         Some(result)
     }
@@ -429,19 +449,27 @@ impl WorkerLoop {
         }
     }
 
+    /// Runs one tick over the due steps the policy chooses.
     fn step_batch(&mut self) {
-        let mut after_end = std::mem::take(&mut self.after_end);
-        after_end.clear();
-        after_end.extend(self.live.iter().map(|l| l.session.due_step_needs_end()));
-        let mut sessions: Vec<&mut Session> =
-            self.live.iter_mut().map(|l| &mut l.session).collect();
+        let now = Instant::now();
+        self.due.clear();
+        self.due
+            .extend(self.live.iter().map(|live| due_step(live, now)));
+        schedule::choose(&self.due, self.batching.max_batch, &mut self.chosen);
+        let mut sessions: Vec<&mut Session> = self
+            .live
+            .iter_mut()
+            .zip(&self.chosen)
+            .filter(|(_, chosen)| **chosen)
+            .map(|(live, _)| &mut live.session)
+            .collect();
         let started = Instant::now();
         match self.batcher.tick(&mut sessions, &mut self.inference) {
             Ok(0) => {}
             Ok(steps) => {
                 let ended = Instant::now();
                 self.observer.tick(steps, ended - started);
-                self.stamp_stepped(&after_end, started, ended);
+                self.stamp_stepped(started, ended);
             }
             Err(error) => {
                 // A graph that fails fails every session of the batch alike.
@@ -451,20 +479,19 @@ impl WorkerLoop {
                 }
             }
         }
-        self.after_end = after_end;
     }
 
-    /// A tick steps every session that had a step due, its oldest: each
-    /// keeps that step's due time and the tick's times for the poses it
-    /// completed (`after_end` as it was before the tick).
-    fn stamp_stepped(&mut self, after_end: &[bool], tick_started: Instant, tick_ended: Instant) {
-        for (live, &after_end) in self.live.iter_mut().zip(after_end) {
-            if let Some(due) = live.due_times.pop_front() {
+    /// Each session the tick stepped keeps its step's due time and the
+    /// tick's times for the poses it completed.
+    fn stamp_stepped(&mut self, tick_started: Instant, tick_ended: Instant) {
+        let stepped = self.live.iter_mut().zip(&self.due).zip(&self.chosen);
+        for ((live, step), _) in stepped.filter(|(_, chosen)| **chosen) {
+            if let (Some(step), Some(due)) = (step, live.due_times.pop_front()) {
                 live.stepped = Some(StepTimes {
                     due,
                     tick_started,
                     tick_ended,
-                    after_end,
+                    after_end: step.after_end,
                 });
             }
         }
@@ -495,4 +522,13 @@ impl WorkerLoop {
             true
         });
     }
+}
+
+/// A live session's due step, if it has one: when it fell due (now, for a
+/// step no input is on record for) and whether only the end made it due.
+fn due_step(live: &Live, now: Instant) -> Option<DueStep> {
+    live.session.has_due_step().then(|| DueStep {
+        after_end: live.session.due_step_needs_end(),
+        since: live.due_times.front().copied().unwrap_or(now),
+    })
 }

@@ -1,0 +1,249 @@
+//! When an engine thread runs a tick and which due steps it takes: the
+//! batching policy, kept apart from the thread so that it is a pure function
+//! of the moment and the queue.
+//!
+//! A tick's graphs cost almost the same for a few sessions as for a full
+//! tile of tract's matrix kernel (8 rows on AVX2: batch 2 to 8 all cost about
+//! twice batch 1, benches/BENCHMARKS.md), while the batch sizes past it cost
+//! a tile each. So a tick takes at most `max_batch` steps, oldest first, and
+//! under load a due step may wait a little for others to fill its batch;
+//! it waits only when steps are falling due fast enough to fill it before
+//! the window closes, so a lightly loaded server steps at once.
+
+use std::time::{Duration, Instant};
+
+/// How an engine thread batches due steps.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct BatchPolicy {
+    /// The most steps one tick runs, and the batch a due step may wait for.
+    pub max_batch: usize,
+    /// How long the oldest due step may wait for the batch to fill.
+    pub window: Duration,
+}
+
+impl Default for BatchPolicy {
+    /// A tile of the AVX2 kernel, and a wait of a quarter of a frame.
+    fn default() -> Self {
+        Self {
+            max_batch: 8,
+            window: Duration::from_millis(8),
+        }
+    }
+}
+
+/// What the thread does next.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Next {
+    /// Run a tick now.
+    Tick,
+    /// Apply input until this moment (or until the batch fills), then ask again.
+    Gather(Instant),
+}
+
+/// The queue as the policy sees it.
+#[derive(Debug, Clone, Copy)]
+pub struct Queue {
+    /// Steps due now (at most one per session counts: a tick steps each
+    /// session once).
+    pub due: usize,
+    /// When the step that has waited longest fell due.
+    pub oldest: Instant,
+    /// Whether another step can still join: some session has none due and
+    /// input is still coming.
+    pub more_can_join: bool,
+    /// Steps falling due per second, lately ([`DueRate`]).
+    pub rate: f64,
+}
+
+impl BatchPolicy {
+    pub fn next(&self, queue: &Queue, now: Instant) -> Next {
+        if queue.due >= self.max_batch || !queue.more_can_join || queue.rate <= 0.0 {
+            return Next::Tick;
+        }
+        let deadline = queue.oldest + self.window;
+        let missing = (self.max_batch - queue.due) as f64;
+        let fills_at = now + Duration::from_secs_f64(missing / queue.rate);
+        if fills_at <= deadline {
+            Next::Gather(deadline)
+        } else {
+            Next::Tick
+        }
+    }
+}
+
+/// A session's due step, as [`choose`] ranks it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub struct DueStep {
+    /// Only the end of its stream made it due: part of the tail, which no
+    /// live listener is waiting on, so it yields to steps of live input.
+    pub after_end: bool,
+    pub since: Instant,
+}
+
+/// Marks which sessions a tick steps: at most `max_batch` of those with a
+/// step due, live input before tails, oldest first. `due[i]` is session i's
+/// due step, if any; `chosen` is rewritten to one flag per session.
+pub fn choose(due: &[Option<DueStep>], max_batch: usize, chosen: &mut Vec<bool>) {
+    let mut ranked: Vec<(DueStep, usize)> = due
+        .iter()
+        .enumerate()
+        .filter_map(|(index, step)| step.map(|step| (step, index)))
+        .collect();
+    ranked.sort_unstable();
+    chosen.clear();
+    chosen.resize(due.len(), false);
+    for &(_, index) in ranked.iter().take(max_batch) {
+        chosen[index] = true;
+    }
+}
+
+/// Steps falling due per second, over the last few tenths of a second.
+#[derive(Debug, Clone)]
+pub struct DueRate {
+    counted: usize,
+    since: Instant,
+    rate: f64,
+}
+
+/// How often the rate is brought up to date; each period weighs as much as
+/// everything before it.
+const RATE_PERIOD: Duration = Duration::from_millis(200);
+
+impl DueRate {
+    pub fn new(now: Instant) -> Self {
+        Self {
+            counted: 0,
+            since: now,
+            rate: 0.0,
+        }
+    }
+
+    /// `steps` more fell due at `now`.
+    pub fn note(&mut self, steps: usize, now: Instant) {
+        self.roll(now);
+        self.counted += steps;
+    }
+
+    pub fn per_second(&mut self, now: Instant) -> f64 {
+        self.roll(now);
+        self.rate
+    }
+
+    fn roll(&mut self, now: Instant) {
+        let elapsed = now.saturating_duration_since(self.since);
+        if elapsed < RATE_PERIOD {
+            return;
+        }
+        let fresh = self.counted as f64 / elapsed.as_secs_f64();
+        self.rate = (self.rate + fresh) / 2.0;
+        self.counted = 0;
+        self.since = now;
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: Duration = Duration::from_millis(1);
+
+    fn policy() -> BatchPolicy {
+        BatchPolicy {
+            max_batch: 8,
+            window: 8 * MS,
+        }
+    }
+
+    fn queue(due: usize, oldest: Instant, rate: f64) -> Queue {
+        Queue {
+            due,
+            oldest,
+            more_can_join: true,
+            rate,
+        }
+    }
+
+    #[test]
+    fn a_due_step_waits_only_while_the_batch_is_expected_to_fill_in_the_window() {
+        let now = Instant::now();
+        // 7 missing at 1000 a second: full after 7 ms, within 8.
+        assert_eq!(
+            policy().next(&queue(1, now, 1000.0), now),
+            Next::Gather(now + 8 * MS)
+        );
+        // At 800 a second the 7 take 8.75 ms: step at once.
+        assert_eq!(policy().next(&queue(1, now, 800.0), now), Next::Tick);
+        // 3 ms into the window, 4 missing at 1000 a second: full 7 ms after
+        // the oldest fell due.
+        let oldest = now - 3 * MS;
+        assert_eq!(
+            policy().next(&queue(4, oldest, 1000.0), now),
+            Next::Gather(oldest + 8 * MS)
+        );
+        // The window closed.
+        assert_eq!(policy().next(&queue(7, now - 8 * MS, 1e9), now), Next::Tick);
+    }
+
+    #[test]
+    fn a_full_batch_a_closed_input_or_an_idle_server_steps_at_once() {
+        let now = Instant::now();
+        assert_eq!(policy().next(&queue(8, now, 1e6), now), Next::Tick);
+        assert_eq!(policy().next(&queue(20, now, 1e6), now), Next::Tick);
+        assert_eq!(policy().next(&queue(1, now, 0.0), now), Next::Tick);
+        let no_one_else = Queue {
+            more_can_join: false,
+            ..queue(1, now, 1e6)
+        };
+        assert_eq!(policy().next(&no_one_else, now), Next::Tick);
+        let no_window = BatchPolicy {
+            window: Duration::ZERO,
+            ..policy()
+        };
+        assert_eq!(no_window.next(&queue(1, now, 1e9), now), Next::Tick);
+    }
+
+    #[test]
+    fn a_tick_takes_live_steps_before_tails_and_the_oldest_first() {
+        let t0 = Instant::now();
+        let live = |ms| {
+            Some(DueStep {
+                after_end: false,
+                since: t0 + ms * MS,
+            })
+        };
+        let tail = |ms| {
+            Some(DueStep {
+                after_end: true,
+                since: t0 + ms * MS,
+            })
+        };
+        let due = [tail(0), live(5), None, live(2), live(9), tail(1)];
+        let mut chosen = vec![true; 2];
+        choose(&due, 3, &mut chosen);
+        assert_eq!(chosen, [false, true, false, true, true, false]);
+        choose(&due, 4, &mut chosen);
+        assert_eq!(chosen, [true, true, false, true, true, false]);
+        choose(&due, 100, &mut chosen);
+        assert_eq!(chosen, [true, true, false, true, true, true]);
+        choose(&due, 1, &mut chosen);
+        assert_eq!(chosen, [false, false, false, true, false, false]);
+    }
+
+    #[test]
+    fn the_due_rate_follows_the_steps_falling_due() {
+        let t0 = Instant::now();
+        let mut rate = DueRate::new(t0);
+        assert_eq!(rate.per_second(t0), 0.0);
+        // 100 steps in each 200 ms: 500 a second, approached by halves.
+        for period in 1..=12 {
+            for step in 0..100 {
+                rate.note(1, t0 + (period - 1) * 200 * MS + step * MS);
+            }
+        }
+        let steady = rate.per_second(t0 + 2400 * MS);
+        assert!((steady - 500.0).abs() < 1.0, "{steady}");
+        // Then nothing for a second: the rate falls.
+        let idle = rate.per_second(t0 + 3400 * MS);
+        assert!(idle < 300.0, "{idle}");
+    }
+}
