@@ -61,9 +61,11 @@ impl BatchPolicy {
             return Next::Tick;
         }
         let deadline = queue.oldest + self.window;
-        let missing = (self.max_batch - queue.due) as f64;
-        let fills_at = now + Duration::from_secs_f64(missing / queue.rate);
-        if fills_at <= deadline {
+        // In seconds, not as a Duration: after a long idle the rate is so
+        // small that the time to fill would overflow one.
+        let seconds_to_fill = (self.max_batch - queue.due) as f64 / queue.rate;
+        let seconds_left = deadline.saturating_duration_since(now).as_secs_f64();
+        if seconds_to_fill <= seconds_left {
             Next::Gather(deadline)
         } else {
             Next::Tick
@@ -190,6 +192,7 @@ mod tests {
         assert_eq!(policy().next(&queue(8, now, 1e6), now), Next::Tick);
         assert_eq!(policy().next(&queue(20, now, 1e6), now), Next::Tick);
         assert_eq!(policy().next(&queue(1, now, 0.0), now), Next::Tick);
+        assert_eq!(policy().next(&queue(1, now, 1e-300), now), Next::Tick);
         let no_one_else = Queue {
             more_can_join: false,
             ..queue(1, now, 1e6)
