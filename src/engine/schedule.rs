@@ -3,9 +3,9 @@
 //! of the moment and the queue.
 //!
 //! A tick's graphs cost almost the same for a few sessions as for a full
-//! tile of tract's matrix kernel (8 rows on AVX2: batch 2 to 8 all cost about
-//! twice batch 1, benches/BENCHMARKS.md), while the batch sizes past it cost
-//! a tile each. So a tick takes at most `max_batch` steps, oldest first, and
+//! tile of tract's matrix kernel (8 rows on AVX2: batches of 2 to 8 all cost
+//! two to three times batch 1, benches/BENCHMARKS.md), and every tile past
+//! it as much again. So a tick takes at most `max_batch` steps, oldest first, and
 //! under load a due step may wait a little for others to fill its batch;
 //! it waits only when steps are falling due fast enough to fill it before
 //! the window closes, so a lightly loaded server steps at once.
