@@ -12,7 +12,7 @@ use axum::extract::ws::Message;
 use futures_util::StreamExt;
 use tokio::sync::mpsc;
 use tokio::time::{Instant, sleep_until};
-use tracing::warn;
+use tracing::{error, warn};
 
 use super::Phase;
 use super::config::Limits;
@@ -21,7 +21,7 @@ use super::protocol::{
     ClientMessage, ErrorCode, Fault, Pacing, PcmDecoder, PoseFormat, Start, going_away_json,
     pose_binary, warning_json,
 };
-use super::session::{Connection, Outcome, Reader, Stop, Writer, slow_reader, write};
+use super::session::{Connection, Outcome, Reader, Stop, Writer, write};
 use crate::engine::{Event, SessionFailure, SessionHandle, StepTimes};
 use crate::stream::{Pose, SessionError, Summary};
 
@@ -239,9 +239,10 @@ impl Live {
             }
             Some(Event::End(summary)) => self.summary = Some(summary),
             Some(Event::Failed(failure)) => return Err(failure_fault(failure).into()),
-            // The engine dropped the session: the queue overflowed (checked
-            // by the caller) or the engine stopped.
-            None => return Err(slow_reader(limits).into()),
+            // The engine dropped the session: the queue overflowed (the
+            // caller tells it by its flag and says `slow_reader`) or the
+            // engine's thread stopped.
+            None => return Err(engine_stopped().into()),
         }
         Ok(())
     }
@@ -370,6 +371,14 @@ impl Live {
             }
         }
     }
+}
+
+fn engine_stopped() -> Fault {
+    error!("the session's engine thread stopped");
+    Fault::new(
+        ErrorCode::Internal,
+        "the inference engine stopped; the server log has the details",
+    )
 }
 
 /// The client's view of a failure inside the engine; internal detail stays
