@@ -6,13 +6,13 @@
 //! and get its output through the [`Sink`] they opened it with. Commands
 //! travel over one channel per thread, so each session's input is applied in
 //! the order it was sent; a thread applies every waiting command before each
-//! batch, so a batch holds every session whose step is due at that moment.
-//! Which due steps a tick takes, and when, is the batching policy's
-//! ([`schedule`]). The engine is runtime-agnostic: a sink may feed a tokio channel, a std
-//! channel or a file. Each pose comes with the moments its step passed
-//! through the thread ([`StepTimes`]), and the observer hears how long input
-//! waited in the channel, so that the server can say where a frame's latency
-//! goes.
+//! batch, so a batch sees every step due at that moment. Which of them a tick
+//! takes, and whether it first waits for more, is the batching policy's
+//! ([`schedule`]). The engine is runtime-agnostic: a sink may feed a tokio
+//! channel, a std channel or a file. Each pose comes with the moments its
+//! step passed through the thread ([`StepTimes`]), and the observer hears how
+//! long input waited in the channel, so that the server can say where a
+//! frame's latency goes.
 
 use std::collections::VecDeque;
 use std::sync::Arc;
