@@ -348,16 +348,12 @@ impl WorkerLoop {
 
     /// The due steps as the policy sees them; none when no step is due.
     fn queue(&mut self, now: Instant) -> Option<Queue> {
-        let steps = self.live.iter().filter_map(|live| due_step(live, now));
-        let (due, oldest) = steps.fold(
-            (0, None),
-            |(due, oldest): (usize, Option<Instant>), step| {
-                (
-                    due + 1,
-                    Some(oldest.map_or(step.since, |o| o.min(step.since))),
-                )
-            },
-        );
+        let mut due = 0;
+        let mut oldest: Option<Instant> = None;
+        for step in self.live.iter().filter_map(|live| due_step(live, now)) {
+            due += 1;
+            oldest = Some(oldest.map_or(step.since, |o| o.min(step.since)));
+        }
         Some(Queue {
             due,
             oldest: oldest?,
