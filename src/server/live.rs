@@ -12,7 +12,7 @@ use axum::extract::ws::Message;
 use futures_util::StreamExt;
 use tokio::sync::mpsc;
 use tokio::time::{Instant, sleep_until};
-use tracing::{error, warn};
+use tracing::warn;
 
 use super::Phase;
 use super::config::Limits;
@@ -373,8 +373,9 @@ impl Live {
     }
 }
 
+/// Not logged here: a queue that overflowed ends the same way, and a thread
+/// that panicked has said so on stderr.
 fn engine_stopped() -> Fault {
-    error!("the session's engine thread stopped");
     Fault::new(
         ErrorCode::Internal,
         "the inference engine stopped; the server log has the details",
