@@ -29,7 +29,7 @@ use crate::text::WordSpan;
 mod schedule;
 
 pub use schedule::BatchPolicy;
-use schedule::{DueRate, DueStep, Next, Queue};
+use schedule::{Choice, DueRate, DueStep, Next, Queue};
 
 /// What a session produces, in order; `End` or `Failed` is its last event.
 #[derive(Debug, Clone, PartialEq)]
@@ -290,7 +290,7 @@ struct WorkerLoop {
     /// Per live session, its due step, and whether this tick takes it (kept
     /// between ticks to spare allocations).
     due: Vec<Option<DueStep>>,
-    chosen: Vec<bool>,
+    choice: Choice,
     due_rate: DueRate,
     observer: Arc<dyn TickObserver>,
     batching: BatchPolicy,
@@ -312,7 +312,7 @@ impl WorkerLoop {
             live: Vec::new(),
             batcher: Batcher::default(),
             due: Vec::new(),
-            chosen: Vec::new(),
+            choice: Choice::default(),
             due_rate: DueRate::new(Instant::now()),
             observer: options.observer.clone(),
             batching: options.batching,
@@ -451,11 +451,11 @@ impl WorkerLoop {
         self.due.clear();
         self.due
             .extend(self.live.iter().map(|live| due_step(live, now)));
-        schedule::choose(&self.due, self.batching.max_batch, &mut self.chosen);
+        let chosen = self.choice.choose(&self.due, self.batching.max_batch);
         let mut sessions: Vec<&mut Session> = self
             .live
             .iter_mut()
-            .zip(&self.chosen)
+            .zip(chosen)
             .filter(|(_, chosen)| **chosen)
             .map(|(live, _)| &mut live.session)
             .collect();
@@ -480,7 +480,11 @@ impl WorkerLoop {
     /// Each session the tick stepped keeps its step's due time and the
     /// tick's times for the poses it completed.
     fn stamp_stepped(&mut self, tick_started: Instant, tick_ended: Instant) {
-        let stepped = self.live.iter_mut().zip(&self.due).zip(&self.chosen);
+        let stepped = self
+            .live
+            .iter_mut()
+            .zip(&self.due)
+            .zip(self.choice.chosen());
         for ((live, step), _) in stepped.filter(|(_, chosen)| **chosen) {
             if let (Some(step), Some(due)) = (step, live.due_times.pop_front()) {
                 live.stepped = Some(StepTimes {

@@ -73,7 +73,7 @@ impl BatchPolicy {
     }
 }
 
-/// A session's due step, as [`choose`] ranks it.
+/// A session's due step, as [`Choice`] ranks it.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
 pub struct DueStep {
     /// Only the end of its stream made it due: part of the tail, which no
@@ -82,20 +82,37 @@ pub struct DueStep {
     pub since: Instant,
 }
 
-/// Marks which sessions a tick steps: at most `max_batch` of those with a
-/// step due, live input before tails, oldest first. `due[i]` is session i's
-/// due step, if any; `chosen` is rewritten to one flag per session.
-pub fn choose(due: &[Option<DueStep>], max_batch: usize, chosen: &mut Vec<bool>) {
-    let mut ranked: Vec<(DueStep, usize)> = due
-        .iter()
-        .enumerate()
-        .filter_map(|(index, step)| step.map(|step| (step, index)))
-        .collect();
-    ranked.sort_unstable();
-    chosen.clear();
-    chosen.resize(due.len(), false);
-    for &(_, index) in ranked.iter().take(max_batch) {
-        chosen[index] = true;
+/// Which sessions a tick steps: at most `max_batch` of those with a step
+/// due, live input before tails, oldest first. Keeps its buffers from tick
+/// to tick, so that choosing allocates nothing once warm.
+#[derive(Debug, Default)]
+pub struct Choice {
+    ranked: Vec<(DueStep, usize)>,
+    chosen: Vec<bool>,
+}
+
+impl Choice {
+    /// `due[i]` is session i's due step, if any; returns one flag per
+    /// session, set for those the tick takes.
+    pub fn choose(&mut self, due: &[Option<DueStep>], max_batch: usize) -> &[bool] {
+        self.ranked.clear();
+        self.ranked.extend(
+            due.iter()
+                .enumerate()
+                .filter_map(|(index, step)| step.map(|step| (step, index))),
+        );
+        self.ranked.sort_unstable();
+        self.chosen.clear();
+        self.chosen.resize(due.len(), false);
+        for &(_, index) in self.ranked.iter().take(max_batch) {
+            self.chosen[index] = true;
+        }
+        &self.chosen
+    }
+
+    /// The flags of the last choice.
+    pub fn chosen(&self) -> &[bool] {
+        &self.chosen
     }
 }
 
@@ -221,15 +238,23 @@ mod tests {
             })
         };
         let due = [tail(0), live(5), None, live(2), live(9), tail(1)];
-        let mut chosen = vec![true; 2];
-        choose(&due, 3, &mut chosen);
-        assert_eq!(chosen, [false, true, false, true, true, false]);
-        choose(&due, 4, &mut chosen);
-        assert_eq!(chosen, [true, true, false, true, true, false]);
-        choose(&due, 100, &mut chosen);
-        assert_eq!(chosen, [true, true, false, true, true, true]);
-        choose(&due, 1, &mut chosen);
-        assert_eq!(chosen, [false, false, false, true, false, false]);
+        let mut choice = Choice::default();
+        assert_eq!(
+            choice.choose(&due, 3),
+            [false, true, false, true, true, false]
+        );
+        assert_eq!(
+            choice.choose(&due, 4),
+            [true, true, false, true, true, false]
+        );
+        assert_eq!(
+            choice.choose(&due, 100),
+            [true, true, false, true, true, true]
+        );
+        assert_eq!(
+            choice.choose(&due, 1),
+            [false, false, false, true, false, false]
+        );
     }
 
     #[test]
