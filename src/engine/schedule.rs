@@ -239,22 +239,15 @@ mod tests {
         };
         let due = [tail(0), live(5), None, live(2), live(9), tail(1)];
         let mut choice = Choice::default();
-        assert_eq!(
-            choice.choose(&due, 3),
-            [false, true, false, true, true, false]
-        );
-        assert_eq!(
-            choice.choose(&due, 4),
-            [true, true, false, true, true, false]
-        );
-        assert_eq!(
-            choice.choose(&due, 100),
-            [true, true, false, true, true, true]
-        );
-        assert_eq!(
-            choice.choose(&due, 1),
-            [false, false, false, true, false, false]
-        );
+        let expected: [(usize, [bool; 6]); 4] = [
+            (3, [false, true, false, true, true, false]),
+            (4, [true, true, false, true, true, false]),
+            (100, [true, true, false, true, true, true]),
+            (1, [false, false, false, true, false, false]),
+        ];
+        for (max_batch, chosen) in expected {
+            assert_eq!(choice.choose(&due, max_batch), chosen, "{max_batch}");
+        }
     }
 
     #[test]
