@@ -1,65 +1,70 @@
 //! Admission by measured load. What a session costs depends on the machine,
 //! the model and how many sessions share a batch, so the server measures it
-//! instead of trusting a fixed `--max-sessions`: every quarter second it
-//! samples its own CPU time (every thread: the engine's and the runtime's),
-//! and over the last two seconds it knows its load (CPU time per second, as a
-//! share of the CPUs it may use) and the share of one session. A new session
-//! is admitted only while the sessions open plus one, at that share, stay
-//! within `--max-cpu-load`; otherwise the client gets `server_full` and
-//! `/readyz` answers 503, so that a load balancer sends the next client
-//! elsewhere, and admission resumes as soon as the load falls.
+//! instead of trusting a fixed `--max-sessions`. Every quarter second it
+//! samples its own CPU time (every thread: the engine's and the runtime's);
+//! over the last two seconds that is its load, CPU time per second as a
+//! share of the CPUs it may use. What one more session adds to that load is
+//! timed once at startup: the share of one session in a full tick
+//! (`--max-batch` real sessions through the whole pipeline, fed 48 kHz audio,
+//! which is resampled), because a busy server's ticks are full and each
+//! further session costs one row of a full tick; a quarter more covers its
+//! work on the runtime's threads (reading audio, writing poses). A session at low counts
+//! costs more (its ticks are part-empty), but that is in the measured load,
+//! which is what the prediction starts from.
 //!
-//! The share of a session falls as sessions are added (a batch shares the
-//! graph calls), so the load is not the session count times one share: once
-//! the server has held two session counts at least two apart, each for a
-//! whole window, it fits the load as a fixed part plus a marginal share per
-//! session (least squares over the counts it has held) and admits while that
-//! line, at one more session, stays within the limit. Until then it uses the
-//! mean share, which errs on the safe side. A fresh server, with nothing
-//! measured yet, takes the share of a lone session from one model step at
-//! batch 1, timed at startup: dearer than a session among many, so a burst of
-//! clients at start is admitted cautiously too. Whatever the estimate, no
-//! session is admitted while the measured load is at the limit.
+//! A new session is admitted only while the load measured now, plus that
+//! share for every session the measurement does not yet show (the new one,
+//! and those opened too recently to have run a whole window past their
+//! lookahead), stays within `--max-cpu-load`, and while the load measured now
+//! is below it. Otherwise the client gets `server_full` and `/readyz`
+//! answers 503, so that a load balancer sends the next client elsewhere;
+//! admission resumes as soon as the load falls. A burst of clients at a
+//! fresh server is admitted up to the limit at the startup share.
 
-use std::collections::{BTreeMap, VecDeque};
-use std::sync::Mutex;
+use std::collections::VecDeque;
+use std::sync::{Arc, Mutex};
 use std::time::{Duration, Instant};
 
+use crate::audio::Pcm;
 use crate::model::{Model, ModelError};
 
 /// How far back the load is measured.
 const WINDOW: Duration = Duration::from_secs(2);
+/// How long a new session costs less than it will: its first steps wait for
+/// its lookahead (about a second for the default model), so its load shows
+/// in a whole window only this long after it opened.
+const SETTLING: Duration = Duration::from_millis(1500);
+/// What a session costs outside the engine (reading its audio, writing its
+/// poses: the runtime's threads), as a part of its engine cost. Measured:
+/// at 56 sessions of 48 kHz input and JSON poses on one core of the 2-core
+/// AMD EPYC VM, the runtime's threads used 0.12 of the core and the engine
+/// thread 0.67, with 0.0099 CPU seconds per second timed at startup per
+/// session in a full tick: 0.0021 per session, 0.21 of that (a quarter with
+/// room to spare, benches/BENCHMARKS.md).
+const RUNTIME_PART: f64 = 0.25;
+/// How long the startup timing of a session runs.
+const BENCH_BUDGET: Duration = Duration::from_millis(200);
 /// How often the server samples its CPU time.
 pub const SAMPLE_INTERVAL: Duration = Duration::from_millis(250);
-/// Session counts whose load is remembered for the fit.
-const REMEMBERED_COUNTS: usize = 32;
-/// Weight of a new window in a count's remembered load.
-const NEW_WINDOW_WEIGHT: f64 = 0.3;
-/// The fitted marginal share is taken as at least this part of the mean
-/// share at the largest count held, so that noise cannot make sessions look
-/// nearly free.
-const LEAST_MARGINAL_PART: f64 = 0.5;
 
 pub struct LoadMeter {
     /// CPUs the process may use (its affinity mask and cgroup quota).
     cpus: f64,
     /// The most load admitted, as a share of `cpus`; 0: admission by load is off.
     max_load: f64,
-    /// One session's share of `cpus` until one is measured.
-    initial_share: f64,
+    /// What one more session adds to the load, as a share of `cpus`.
+    share: f64,
     window: Mutex<Window>,
 }
 
 #[derive(Default)]
 struct Window {
+    /// The samples of the last `WINDOW + SETTLING`.
     samples: VecDeque<Sample>,
     load: f64,
-    /// One session's share, once a window with sessions throughout was measured.
-    share: Option<f64>,
-    /// Load by session count, of windows that held that count throughout,
-    /// with when each was last seen (a sample number), for forgetting.
-    held: BTreeMap<usize, (f64, u64)>,
-    windows: u64,
+    /// Sessions open throughout the last `WINDOW + SETTLING`: those whose
+    /// whole cost the load shows.
+    counted: usize,
 }
 
 #[derive(Debug, Clone, Copy)]
@@ -69,34 +74,32 @@ struct Sample {
     sessions: usize,
 }
 
-/// What the meter knows now, for `/metrics`.
+/// What the meter knows now, for `/metrics` and `server_full`.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reading {
     /// CPU time per second over the window, as a share of the CPUs.
     pub load: f64,
-    /// What one more session costs, as a share of the CPUs (the marginal
-    /// share of the fit, else the mean share), over a fixed part of the load
-    /// (0 without a fit), and whether it was measured (else it is the
-    /// startup estimate).
+    /// Sessions whose whole cost that load includes.
+    pub counted: usize,
+    /// What one more session adds, as a share of the CPUs (timed at startup).
     pub share: f64,
-    pub fixed: f64,
-    pub measured: bool,
-    /// Sessions that fit within the load limit at that share.
+    /// Sessions that fit within the load limit: those counted, and as many
+    /// more as the room left holds at that share.
     pub capacity: usize,
 }
 
 impl LoadMeter {
-    /// `initial_session_seconds`: CPU seconds a lone session costs per second.
-    pub fn new(max_load: f64, initial_session_seconds: f64) -> Self {
+    /// `session_seconds`: CPU seconds per second one more session adds.
+    pub fn new(max_load: f64, session_seconds: f64) -> Self {
         let cpus = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
-        Self::with_cpus(cpus, max_load, initial_session_seconds)
+        Self::with_cpus(cpus, max_load, session_seconds)
     }
 
-    fn with_cpus(cpus: f64, max_load: f64, initial_session_seconds: f64) -> Self {
+    fn with_cpus(cpus: f64, max_load: f64, session_seconds: f64) -> Self {
         Self {
             cpus,
             max_load,
-            initial_share: initial_session_seconds / cpus,
+            share: session_seconds / cpus,
             window: Mutex::new(Window::default()),
         }
     }
@@ -118,26 +121,22 @@ impl LoadMeter {
         let mut window = self.window.lock().expect("no panic while locked");
         let samples = &mut window.samples;
         samples.push_back(Sample { at, cpu, sessions });
-        while samples.front().is_some_and(|s| at - s.at > WINDOW) {
+        while samples
+            .front()
+            .is_some_and(|s| at - s.at > WINDOW + SETTLING)
+        {
             samples.pop_front();
         }
-        let first = *samples.front().expect("just pushed");
+        let Some(first) = samples.iter().find(|s| at - s.at <= WINDOW).copied() else {
+            return;
+        };
         let span = (at - first.at).as_secs_f64();
         if span < WINDOW.as_secs_f64() / 2.0 {
             return;
         }
-        let load = cpu.saturating_sub(first.cpu).as_secs_f64() / span / self.cpus;
-        let fewest = samples.iter().map(|s| s.sessions).min().unwrap_or(0);
-        let mean = samples.iter().map(|s| s.sessions).sum::<usize>() as f64 / samples.len() as f64;
-        let most = samples.iter().map(|s| s.sessions).max().unwrap_or(0);
-        window.load = load;
-        // A window with idle moments would make a session look cheaper than it is.
-        if fewest > 0 {
-            window.share = Some(load / mean);
-        }
-        if fewest > 0 && fewest == most {
-            window.remember(fewest, load);
-        }
+        let counted = samples.iter().map(|s| s.sessions).min().unwrap_or(0);
+        window.load = cpu.saturating_sub(first.cpu).as_secs_f64() / span / self.cpus;
+        window.counted = counted;
     }
 
     /// Whether one more session fits beside `open` ones.
@@ -151,96 +150,45 @@ impl LoadMeter {
 
     pub fn reading(&self) -> Reading {
         let window = self.window.lock().expect("no panic while locked");
-        let (fixed, share) = match window.fit() {
-            Some(line) => line,
-            None => (0.0, window.share.unwrap_or(self.initial_share)),
-        };
         let capacity = if self.max_load == 0.0 {
             usize::MAX
         } else {
             // The epsilon keeps 0.7 / 0.0125 at 56, not 55.99... floored.
-            ((self.max_load - fixed).max(0.0) / share + 1e-9).floor() as usize
+            let room = (self.max_load - window.load) / self.share + 1e-9;
+            (window.counted as f64 + room).max(0.0).floor() as usize
         };
         Reading {
             load: window.load,
-            share,
-            fixed,
-            measured: window.share.is_some(),
+            counted: window.counted,
+            share: self.share,
             capacity,
         }
     }
 }
 
-impl Window {
-    fn remember(&mut self, sessions: usize, load: f64) {
-        self.windows += 1;
-        let seen = self.windows;
-        let entry = self.held.entry(sessions).or_insert((load, seen));
-        *entry = (entry.0 + NEW_WINDOW_WEIGHT * (load - entry.0), seen);
-        if self.held.len() > REMEMBERED_COUNTS {
-            let oldest = (self.held.iter())
-                .min_by_key(|(_, (_, seen))| *seen)
-                .map(|(count, _)| *count)
-                .expect("not empty");
-            self.held.remove(&oldest);
-        }
-    }
-
-    /// The load as (fixed part, marginal share per session), fitted by least
-    /// squares over the session counts held, if they span two sessions or
-    /// more; the marginal share is kept to at least `LEAST_MARGINAL_PART` of
-    /// the mean share at the largest count.
-    fn fit(&self) -> Option<(f64, f64)> {
-        let (&fewest, _) = self.held.first_key_value()?;
-        let (&most, &(load_at_most, _)) = self.held.last_key_value()?;
-        if most < fewest + 2 {
-            return None;
-        }
-        let n = self.held.len() as f64;
-        let mean_x = self.held.keys().map(|&x| x as f64).sum::<f64>() / n;
-        let mean_y = self.held.values().map(|(y, _)| y).sum::<f64>() / n;
-        let (mut covariance, mut variance) = (0.0, 0.0);
-        for (&x, &(y, _)) in &self.held {
-            let dx = x as f64 - mean_x;
-            covariance += dx * (y - mean_y);
-            variance += dx * dx;
-        }
-        let least = LEAST_MARGINAL_PART * load_at_most / most as f64;
-        let marginal = (covariance / variance).max(least);
-        let fixed = (mean_y - marginal * mean_x).max(0.0);
-        Some((fixed, marginal))
-    }
-}
-
-/// CPU seconds per second that one session costs alone: the CPU time of
-/// model steps at batch 1 (the dearest a step gets per session), 30 of them
-/// a second. CPU time rather than wall time, so that a machine busy at
-/// startup does not make sessions look dearer than they are.
-pub fn lone_session_seconds(model: &Model) -> Result<f64, ModelError> {
-    let before = thread_cpu_time();
-    let timing = crate::bench::graphs(model, 1, Duration::from_millis(100))?;
-    let per_step = (thread_cpu_time() - before).as_secs_f64() / timing.ticks as f64;
-    Ok(per_step * model.bundle.fps)
+/// CPU seconds per second that one more session adds once ticks are full:
+/// the median tick of `batch` real sessions through the whole pipeline, fed
+/// 48 kHz audio (`bench::pipeline`), per session, one tick per frame, and
+/// the runtime's part on top (`RUNTIME_PART`). The median, so that a moment
+/// of a busy machine at startup does not make sessions look dearer than
+/// they are.
+pub fn session_seconds(model: &Arc<Model>, batch: usize) -> Result<f64, ModelError> {
+    const RATE: u32 = 48_000;
+    let speech = Pcm {
+        sample_rate: RATE,
+        samples: crate::bench::filler(RATE as usize * 4, 5),
+    };
+    let timing = crate::bench::pipeline(model, &speech, batch, BENCH_BUDGET)?;
+    let engine = timing.p50.as_secs_f64() / batch as f64 * model.bundle.fps;
+    Ok(engine * (1.0 + RUNTIME_PART))
 }
 
 /// CPU time used by every thread of this process so far.
 fn process_cpu_time() -> Duration {
-    cpu_time(libc::RUSAGE_SELF)
-}
-
-/// CPU time used by the calling thread so far (the process's elsewhere).
-fn thread_cpu_time() -> Duration {
-    #[cfg(target_os = "linux")]
-    return cpu_time(libc::RUSAGE_THREAD);
-    #[cfg(not(target_os = "linux"))]
-    return cpu_time(libc::RUSAGE_SELF);
-}
-
-fn cpu_time(who: libc::c_int) -> Duration {
     // SAFETY: getrusage only writes the struct it is given.
     let usage = unsafe {
         let mut usage = std::mem::zeroed::<libc::rusage>();
-        libc::getrusage(who, &mut usage);
+        libc::getrusage(libc::RUSAGE_SELF, &mut usage);
         usage
     };
     let time = |t: libc::timeval| Duration::new(t.tv_sec as u64, t.tv_usec as u32 * 1000);
@@ -272,90 +220,61 @@ mod tests {
         }
     }
 
-    /// A one-CPU meter (limit 70 %, a lone session 6 %) that held `first`
-    /// and then `second` (load, sessions) for three seconds each.
-    fn held_two_counts(first: (f64, usize), second: (f64, usize)) -> Reading {
-        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.06);
-        let origin = Instant::now();
-        feed(&meter, origin, (0.0, 3.0), first.0, first.1);
-        feed(&meter, origin, (3.25, 6.25), second.0, second.1);
-        meter.reading()
+    #[test]
+    fn a_fresh_server_admits_by_the_startup_share() {
+        // One CPU, a limit of 70 %, a session adding 1.25 % of it: 56 fit.
+        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.0125);
+        assert_eq!(meter.reading().capacity, 56);
+        assert!(meter.admits(0) && meter.admits(55));
+        assert!(!meter.admits(56));
     }
 
     #[test]
-    fn a_fresh_server_admits_by_the_share_of_a_lone_session() {
-        // One CPU, a limit of 70 %, a lone session costing 6 % of it: 11 fit.
-        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.06);
-        assert_eq!(meter.reading().capacity, 11);
-        assert!(meter.admits(0) && meter.admits(10));
-        assert!(!meter.admits(11));
-    }
-
-    #[test]
-    fn the_measured_share_replaces_the_initial_one() {
-        // Two CPUs, 20 sessions using 0.5 CPU seconds per second: 1.25 % each.
-        let meter = LoadMeter::with_cpus(2.0, 0.7, 0.06);
-        feed(&meter, Instant::now(), (0.0, 3.0), 0.5, 20);
+    fn the_room_left_by_the_measured_load_holds_more_at_the_share() {
+        // Two CPUs, 20 sessions using 0.6 CPU seconds per second (30 %): the
+        // remaining 40 % holds 40 more at 1 % (2 % of one CPU) each.
+        let meter = LoadMeter::with_cpus(2.0, 0.7, 0.02);
+        feed(&meter, Instant::now(), (0.0, 4.0), 0.6, 20);
         let reading = meter.reading();
-        assert!((reading.load - 0.25).abs() < 1e-9, "{reading:?}");
-        assert_eq!(reading.capacity, 56);
-        assert!(meter.admits(55) && !meter.admits(56));
+        assert!((reading.load - 0.3).abs() < 1e-9, "{reading:?}");
+        assert_eq!((reading.counted, reading.capacity), (20, 60), "{reading:?}");
+        assert!(meter.admits(59) && !meter.admits(60));
     }
 
     #[test]
-    fn idle_moments_in_the_window_leave_the_share_as_it_was() {
-        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.06);
+    fn sessions_opened_within_the_settling_time_are_charged_in_full() {
+        // 20 sessions for 4 s, then 30 for the last second: the load does
+        // not show the 10 new ones yet, so they count at the startup share.
+        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.01);
         let origin = Instant::now();
-        feed(&meter, origin, (0.0, 1.0), 0.01, 0);
-        feed(&meter, origin, (1.25, 2.25), 0.01, 5);
-        assert_eq!(
-            meter.reading().capacity,
-            11,
-            "a window with no session counts nothing"
-        );
+        feed(&meter, origin, (0.0, 4.0), 0.3, 20);
+        feed(&meter, origin, (4.25, 5.0), 0.3, 30);
+        assert_eq!(meter.reading().counted, 20);
+        assert_eq!(meter.reading().capacity, 60);
+        feed(&meter, origin, (5.25, 8.5), 0.4, 30);
+        let settled = meter.reading();
+        assert_eq!((settled.counted, settled.capacity), (30, 60), "{settled:?}");
     }
 
     #[test]
-    fn a_line_through_the_counts_held_admits_by_the_marginal_share() {
-        // One CPU: 10 sessions load it 25 %, 20 sessions 35 %: a base of 15 %
-        // and 1 % per session, so 55 fit in 70 % (the mean share at 20, 1.75 %,
-        // would admit only 40).
-        let reading = held_two_counts((0.25, 10), (0.35, 20));
-        assert!((reading.share - 0.01).abs() < 1e-9, "{reading:?}");
-        assert!((reading.fixed - 0.15).abs() < 1e-9, "{reading:?}");
-        assert_eq!(reading.capacity, 55);
-    }
-
-    #[test]
-    fn counts_too_close_together_are_not_fitted() {
-        let reading = held_two_counts((0.25, 10), (0.26, 11));
-        assert_eq!((reading.fixed, reading.capacity), (0.0, 29), "{reading:?}");
-    }
-
-    #[test]
-    fn noise_cannot_make_sessions_nearly_free() {
-        // The same load at 10 and 12 sessions: the marginal share is held at
-        // half the mean share at 12 (0.40 / 12 / 2).
-        let reading = held_two_counts((0.40, 10), (0.40, 12));
-        assert!((reading.share - 0.4 / 24.0).abs() < 1e-9, "{reading:?}");
-        assert_eq!(reading.capacity, 29);
+    fn a_load_over_the_limit_holds_fewer_than_are_open() {
+        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.01);
+        feed(&meter, Instant::now(), (0.0, 4.0), 0.9, 50);
+        assert_eq!(meter.reading().capacity, 30);
+        assert!(!meter.admits(30) && !meter.admits(49));
     }
 
     #[test]
     fn no_session_is_admitted_while_the_load_is_at_the_limit() {
-        // A lone session estimated at 0.1 %, but the process busy at 70 %
-        // (sessions coming and going, so no share is measured).
-        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.001);
-        let origin = Instant::now();
-        for second in 0..3 {
-            let from = second as f64;
-            feed(&meter, origin, (from, from + 0.5), 0.7, 1);
-            feed(&meter, origin, (from + 0.75, from + 0.75), 0.7, 0);
-        }
+        // Ten sessions loaded the CPU to 72 % and eight of them have just
+        // ended: the two left are under the capacity of 8, but the load of
+        // the window is still over the limit.
+        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.01);
+        feed(&meter, Instant::now(), (0.0, 4.0), 0.72, 10);
         let reading = meter.reading();
-        assert_eq!(reading.capacity, 700, "{reading:?}");
+        assert_eq!(reading.capacity, 8, "{reading:?}");
+        assert!(!meter.admits(2), "{reading:?}");
         assert!(meter.admits(0), "an idle server always takes one");
-        assert!(!meter.admits(1), "{reading:?}");
     }
 
     #[test]

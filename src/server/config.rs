@@ -107,9 +107,10 @@ pub struct Limits {
     #[arg(long, env = "RECELL_MAX_SESSIONS", default_value_t = 128)]
     pub max_sessions: usize,
     /// Admission by measured load: a new session is refused with
-    /// `server_full` (and `/readyz` answers 503) when the sessions open plus
-    /// one, at the CPU share one session is measured to cost, would load the
-    /// CPUs the server may use beyond this fraction. 0 turns it off.
+    /// `server_full` (and `/readyz` answers 503) when the load measured now,
+    /// plus what each session not yet in it adds (timed at startup in a full
+    /// tick), would load the CPUs the server may use beyond this fraction.
+    /// 0 turns it off.
     #[arg(long, env = "RECELL_MAX_CPU_LOAD", default_value_t = 0.7)]
     pub max_cpu_load: f64,
     /// Largest WebSocket message accepted, in bytes.

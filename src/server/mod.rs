@@ -90,14 +90,14 @@ pub async fn run(
     };
     let models = Models::start(models, &config, &options)?;
     let web = web_dir(config.web.as_deref());
-    let lone_session = lone_session_seconds(&models).await?;
+    let session_seconds = session_seconds(&models, config.max_batch).await?;
     info!(
-        cpu_share = format!("{lone_session:.3}"),
-        "a lone session's CPU seconds per second, until sessions are measured"
+        cpu_seconds = format!("{session_seconds:.4}"),
+        "CPU seconds per second one more session adds in a full tick"
     );
     let state = Arc::new(AppState {
         slots: Arc::new(Semaphore::new(config.limits.max_sessions)),
-        load: LoadMeter::new(config.limits.max_cpu_load, lone_session),
+        load: LoadMeter::new(config.limits.max_cpu_load, session_seconds),
         phase: watch::Sender::new(Phase::Serving),
         models,
         instance: instance_id(),
@@ -132,14 +132,13 @@ pub async fn run(
     Ok(())
 }
 
-/// See `capacity::lone_session_seconds`: the dearest model's, off the
-/// runtime's threads, so that admission errs on the safe side until
-/// sessions are measured.
-async fn lone_session_seconds(models: &Models) -> anyhow::Result<f64> {
+/// See `capacity::session_seconds`: the dearest model's, off the runtime's
+/// threads.
+async fn session_seconds(models: &Models, batch: usize) -> anyhow::Result<f64> {
     let mut dearest: f64 = 0.0;
     for served in models.iter() {
         let model = served.model.clone();
-        let seconds = tokio::task::spawn_blocking(move || capacity::lone_session_seconds(&model));
+        let seconds = tokio::task::spawn_blocking(move || capacity::session_seconds(&model, batch));
         dearest = dearest.max(seconds.await??);
     }
     Ok(dearest)

@@ -76,19 +76,12 @@ impl Full {
                 max_load,
             } => format!(
                 "{open} sessions are open and the CPU limit ({:.0} % of {cpus} CPU, --max-cpu-load) \
-                 leaves no room for another: the load is {:.0} %, and at {:.1} % per session{} ({}) \
-                 the limit holds {}; try again later",
+                 leaves no room for another: the load is {:.0} % with {} sessions counted in it, \
+                 and at {:.1} % per further session the limit holds {}; try again later",
                 max_load * 100.0,
                 reading.load * 100.0,
+                reading.counted,
                 reading.share * 100.0,
-                match reading.fixed > 0.0 {
-                    true => format!(" over a base of {:.1} %", reading.fixed * 100.0),
-                    false => String::new(),
-                },
-                match reading.measured {
-                    true => "measured",
-                    false => "estimated at startup",
-                },
                 reading.capacity,
             ),
         }
