@@ -6,9 +6,11 @@
 //! tile of tract's matrix kernel (8 rows on AVX2: batches of 2 to 8 all cost
 //! two to three times batch 1, benches/BENCHMARKS.md), and every tile past
 //! it as much again. So a tick takes at most `max_batch` steps, oldest first, and
-//! under load a due step may wait a little for others to fill its batch;
-//! it waits only when steps are falling due fast enough to fill it before
-//! the window closes, so a lightly loaded server steps at once.
+//! under load a due step may wait a little for others to join its batch;
+//! it waits only when steps are falling due fast enough to fill half of it
+//! before the window closes (a tick of half a tile already costs each step
+//! less than half what a lone step costs), so a lightly loaded server steps
+//! at once. A wait ends when the batch is full or the window closes.
 
 use std::time::{Duration, Instant};
 
@@ -63,7 +65,8 @@ impl BatchPolicy {
         let deadline = queue.oldest + self.window;
         // In seconds, not as a Duration: after a long idle the rate is so
         // small that the time to fill would overflow one.
-        let seconds_to_fill = (self.max_batch - queue.due) as f64 / queue.rate;
+        let worth_a_wait = self.max_batch.div_ceil(2).max(queue.due + 1);
+        let seconds_to_fill = (worth_a_wait - queue.due) as f64 / queue.rate;
         let seconds_left = deadline.saturating_duration_since(now).as_secs_f64();
         if seconds_to_fill <= seconds_left {
             Next::Gather(deadline)
@@ -183,22 +186,23 @@ mod tests {
     }
 
     #[test]
-    fn a_due_step_waits_only_while_the_batch_is_expected_to_fill_in_the_window() {
+    fn a_due_step_waits_only_while_half_the_batch_is_expected_in_the_window() {
         let now = Instant::now();
-        // 7 missing at 1000 a second: full after 7 ms, within 8.
+        // 3 more make half of 8; at 400 a second they come in 7.5 ms, within 8.
         assert_eq!(
-            policy().next(&queue(1, now, 1000.0), now),
+            policy().next(&queue(1, now, 400.0), now),
             Next::Gather(now + 8 * MS)
         );
-        // At 800 a second the 7 take 8.75 ms: step at once.
-        assert_eq!(policy().next(&queue(1, now, 800.0), now), Next::Tick);
-        // 3 ms into the window, 4 missing at 1000 a second: full 7 ms after
-        // the oldest fell due.
+        // At 360 a second the 3 take 8.3 ms: step at once.
+        assert_eq!(policy().next(&queue(1, now, 360.0), now), Next::Tick);
+        // 3 ms into the window with 4 due (half already), one more is worth
+        // the wait if it comes within the 5 ms left.
         let oldest = now - 3 * MS;
         assert_eq!(
-            policy().next(&queue(4, oldest, 1000.0), now),
+            policy().next(&queue(4, oldest, 250.0), now),
             Next::Gather(oldest + 8 * MS)
         );
+        assert_eq!(policy().next(&queue(4, oldest, 150.0), now), Next::Tick);
         // The window closed.
         assert_eq!(policy().next(&queue(7, now - 8 * MS, 1e9), now), Next::Tick);
     }

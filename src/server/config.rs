@@ -42,9 +42,9 @@ pub struct ServerConfig {
     /// kernel; benches/BENCHMARKS.md says how to choose it for a CPU.
     #[arg(long, env = "RECELL_MAX_BATCH", default_value_t = BatchPolicy::default().max_batch)]
     pub max_batch: usize,
-    /// Milliseconds a due step may wait for other sessions' steps to fill
-    /// its batch; it waits only when steps fall due fast enough to fill it
-    /// in time, so a lightly loaded server steps at once (0: never wait).
+    /// Milliseconds a due step may wait for other sessions' steps to join
+    /// its batch; it waits only when steps fall due fast enough to fill half
+    /// of it in time, so a lightly loaded server steps at once (0: never wait).
     #[arg(long, env = "RECELL_BATCH_WINDOW_MS", default_value_t = default_batch_window_ms())]
     pub batch_window_ms: f64,
     /// API keys that may open sessions (comma-separated). None: no key is
