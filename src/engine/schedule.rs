@@ -7,10 +7,11 @@
 //! two to three times batch 1, benches/BENCHMARKS.md), and every tile past
 //! it as much again. So a tick takes at most `max_batch` steps, oldest first, and
 //! under load a due step may wait a little for others to join its batch;
-//! it waits only when steps are falling due fast enough to fill half of it
-//! before the window closes (a tick of half a tile already costs each step
-//! less than half what a lone step costs), so a lightly loaded server steps
-//! at once. A wait ends when the batch is full or the window closes.
+//! it waits only when steps are falling due fast enough to bring it to half
+//! a batch before the window closes (a tick of half a tile already costs each
+//! step less than half what a lone step costs), and from half on only while
+//! the whole batch can still fill in time; so a lightly loaded server steps
+//! at once.
 
 use std::time::{Duration, Instant};
 
@@ -65,8 +66,15 @@ impl BatchPolicy {
         let deadline = queue.oldest + self.window;
         // In seconds, not as a Duration: after a long idle the rate is so
         // small that the time to fill would overflow one.
-        let worth_a_wait = self.max_batch.div_ceil(2).max(queue.due + 1);
-        let seconds_to_fill = (worth_a_wait - queue.due) as f64 / queue.rate;
+        // Below half a batch, half is worth a wait; from there on only a
+        // full batch is, since a tick of 5 costs what a tick of 8 does.
+        let half = self.max_batch.div_ceil(2);
+        let target = if queue.due < half {
+            half
+        } else {
+            self.max_batch
+        };
+        let seconds_to_fill = (target - queue.due) as f64 / queue.rate;
         let seconds_left = deadline.saturating_duration_since(now).as_secs_f64();
         if seconds_to_fill <= seconds_left {
             Next::Gather(deadline)
@@ -195,14 +203,14 @@ mod tests {
         );
         // At 360 a second the 3 take 8.3 ms: step at once.
         assert_eq!(policy().next(&queue(1, now, 360.0), now), Next::Tick);
-        // 3 ms into the window with 4 due (half already), one more is worth
-        // the wait if it comes within the 5 ms left.
+        // 3 ms into the window with 4 due (half already), only the full
+        // batch is worth the wait: 4 more within the 5 ms left.
         let oldest = now - 3 * MS;
         assert_eq!(
-            policy().next(&queue(4, oldest, 250.0), now),
+            policy().next(&queue(4, oldest, 1000.0), now),
             Next::Gather(oldest + 8 * MS)
         );
-        assert_eq!(policy().next(&queue(4, oldest, 150.0), now), Next::Tick);
+        assert_eq!(policy().next(&queue(4, oldest, 700.0), now), Next::Tick);
         // The window closed.
         assert_eq!(policy().next(&queue(7, now - 8 * MS, 1e9), now), Next::Tick);
     }
