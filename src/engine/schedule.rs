@@ -8,10 +8,9 @@
 //! it as much again. So a tick takes at most `max_batch` steps, oldest first, and
 //! under load a due step may wait a little for others to join its batch;
 //! it waits only when steps are falling due fast enough to bring it to half
-//! a batch before the window closes (a tick of half a tile already costs each
-//! step less than half what a lone step costs), and from half on only while
-//! the whole batch can still fill in time; so a lightly loaded server steps
-//! at once.
+//! a batch before the window closes (a tick of half a batch costs little
+//! more than a tick of two), and from half on only while the whole batch can
+//! still fill in time; so a lightly loaded server steps at once.
 
 use std::time::{Duration, Instant};
 

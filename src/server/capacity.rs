@@ -8,9 +8,9 @@
 //! (`--max-batch` real sessions through the whole pipeline, fed 48 kHz audio,
 //! which is resampled), because a busy server's ticks are full and each
 //! further session costs one row of a full tick; a quarter more covers its
-//! work on the runtime's threads (reading audio, writing poses). A session at low counts
-//! costs more (its ticks are part-empty), but that is in the measured load,
-//! which is what the prediction starts from.
+//! work on the runtime's threads (reading audio, writing poses). A session
+//! at low counts costs more (its ticks are part-empty), but that is in the
+//! measured load, which is what the prediction starts from.
 //!
 //! A new session is admitted only while the load measured now, plus that
 //! share for every session the measurement does not yet show (the new one,
