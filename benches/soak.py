@@ -6,10 +6,14 @@ The script starts the server itself (pinned with --server-cpus), waits for
 `recell load` processes (pinned with --load-cpus). Each worker runs one load
 after another, each with a length drawn from --lengths, so that sessions start
 and end at different moments all through the run. Every 10 s it samples the
-server's resident memory (VmRSS). At the end it prints, as Markdown:
+server's resident memory (VmRSS), its CPU time and its engine counters from
+/metrics. At the end it prints, as Markdown:
 
 - RSS after --warmup seconds and at the end, and their ratio;
-- the p99 added latency of the loads that ended in each --bucket seconds;
+- per --bucket seconds: the p99 added latency of the loads that ended in it,
+  and what the engine did meanwhile (ticks per second, mean batch, mean tick,
+  the server's CPU share, the mean wait of a due step for its tick), so that
+  a late stretch shows whether the ticks grew dearer or the steps queued;
 - frames expected, received, missing, duplicated and out of order, sessions
   refused and failed.
 
@@ -28,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import random
 import socket
 import subprocess
@@ -42,12 +47,21 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
 COUNTS = ("frames_expected", "frames_received", "frames_missing", "frames_duplicated", "frames_out_of_order")
+# The /metrics series sampled beside RSS: sums and counts, so that any two
+# samples give the means between them.
+TICK_SECONDS, TICKS = "recell_step_duration_seconds_sum", "recell_step_duration_seconds_count"
+BATCHED = "recell_step_batch_size_sum"
+WAIT_SECONDS = 'recell_frame_stage_seconds_sum{stage="wait_for_tick"}'
+WAITS = 'recell_frame_stage_seconds_count{stage="wait_for_tick"}'
+ENGINE_SERIES = (TICK_SECONDS, TICKS, BATCHED, WAIT_SECONDS, WAITS)
+CLOCK_TICKS = os.sysconf("SC_CLK_TCK")
 
 
 @dataclass
 class Soak:
     started: float
     rss: list[tuple[float, int]] = field(default_factory=list)
+    engine: list[tuple[float, dict[str, float]]] = field(default_factory=list)
     loads: list[tuple[float, dict]] = field(default_factory=list)
     lock: threading.Lock = field(default_factory=threading.Lock)
 
@@ -88,6 +102,45 @@ def resident_bytes(pid: int) -> int:
     raise RuntimeError(f"no VmRSS for process {pid}")
 
 
+def cpu_seconds(pid: int) -> float:
+    """User plus system CPU time of a process (fields 14 and 15 of /proc/PID/stat)."""
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / CLOCK_TICKS
+
+
+def engine_sample(metrics_url: str, pid: int) -> dict[str, float]:
+    """The ENGINE_SERIES values now, and the server's CPU seconds."""
+    with urllib.request.urlopen(metrics_url, timeout=5) as response:
+        text = response.read().decode()
+    values = {}
+    for line in text.splitlines():
+        name, _, value = line.rpartition(" ")
+        if name in ENGINE_SERIES:
+            values[name] = float(value)
+    values["cpu_seconds"] = cpu_seconds(pid)
+    return values
+
+
+def engine_row(soak: Soak, low: float, high: float) -> str:
+    """Ticks/s, mean batch, mean tick (ms), CPU share and mean wait for a tick (ms) between two samples."""
+    inside = [(t, sample) for t, sample in soak.engine if low <= t <= high]
+    if len(inside) < 2:
+        return "- | - | - | - | -"
+    (t0, first), (t1, last) = inside[0], inside[-1]
+    delta = {key: last.get(key, 0.0) - first.get(key, 0.0) for key in last}
+    ticks, seconds = delta[TICKS], t1 - t0
+    if ticks == 0:
+        return "0 | - | - | - | -"
+    cells = [
+        f"{ticks / seconds:.0f}",
+        f"{delta[BATCHED] / ticks:.2f}",
+        f"{delta[TICK_SECONDS] / ticks * 1e3:.2f}",
+        f"{delta['cpu_seconds'] / seconds:.2f}",
+        f"{delta[WAIT_SECONDS] / max(delta[WAITS], 1) * 1e3:.2f}",
+    ]
+    return " | ".join(cells)
+
+
 def worker(args, url: str, sessions: int, seed: int, deadline: float, soak: Soak, scratch: Path) -> None:
     """Runs loads back to back until the next one would end past `deadline`."""
     lengths = random.Random(seed)
@@ -107,6 +160,12 @@ def worker(args, url: str, sessions: int, seed: int, deadline: float, soak: Soak
         run += 1
 
 
+def sample(soak: Soak, pid: int, metrics_url: str) -> None:
+    now = time.monotonic() - soak.started
+    soak.rss.append((now, resident_bytes(pid)))
+    soak.engine.append((now, engine_sample(metrics_url, pid)))
+
+
 def summary(args, soak: Soak) -> tuple[str, bool]:
     warm = next((rss for t, rss in soak.rss if t >= args.warmup), soak.rss[-1][1])
     end = soak.rss[-1][1]
@@ -121,8 +180,9 @@ def summary(args, soak: Soak) -> tuple[str, bool]:
         "|---:|---:|---:|",
         f"| {warm / 1e6:.1f} | {end / 1e6:.1f} | {growth * 100:+.1f} % |",
         "",
-        "| loads ending in | loads | p99 added latency, median / largest of the loads (ms) |",
-        "|---|---:|---:|",
+        "| loads ending in | loads | p99 added latency, median / largest of the loads (ms) "
+        "| ticks/s | mean batch | mean tick (ms) | server CPU (cores) | wait for tick (ms) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|",
     ]
     bucket_count = max(1, int(args.seconds // args.bucket))
     for bucket in range(bucket_count):
@@ -131,7 +191,7 @@ def summary(args, soak: Soak) -> tuple[str, bool]:
         until = float("inf") if bucket == bucket_count - 1 else high
         p99s = sorted(r["p99_ms"] for t, r in soak.loads if low <= t < until and "p99_ms" in r)
         middle = f"{p99s[len(p99s) // 2]:.1f} / {p99s[-1]:.1f}" if p99s else "-"
-        lines.append(f"| {low:.0f}-{high:.0f} s | {len(p99s)} | {middle} |")
+        lines.append(f"| {low:.0f}-{high:.0f} s | {len(p99s)} | {middle} | {engine_row(soak, low, high)} |")
     lines += ["", " · ".join(f"{key} {value}" for key, value in totals.items()), f"refused {refused}, failed {failed}"]
     intact = totals["frames_received"] == totals["frames_expected"] and not any(
         totals[key] for key in ("frames_missing", "frames_duplicated", "frames_out_of_order")
@@ -172,6 +232,7 @@ def main() -> None:
         soak = Soak(started=time.monotonic())
         deadline = soak.started + args.seconds
         url = f"ws://127.0.0.1:{port}/v1/stream"
+        metrics_url = f"http://127.0.0.1:{port}/metrics"
         shares = [args.sessions // args.workers + (i < args.sessions % args.workers) for i in range(args.workers)]
         with tempfile.TemporaryDirectory() as scratch:
             threads = [
@@ -181,17 +242,17 @@ def main() -> None:
             for thread in threads:
                 thread.start()
             while any(thread.is_alive() for thread in threads):
-                soak.rss.append((time.monotonic() - soak.started, resident_bytes(server.pid)))
+                sample(soak, server.pid, metrics_url)
                 for thread in threads:
                     thread.join(timeout=10 / len(threads))
-            soak.rss.append((time.monotonic() - soak.started, resident_bytes(server.pid)))
+            sample(soak, server.pid, metrics_url)
     finally:
         server.terminate()
         server.wait(timeout=60)
     text, healthy = summary(args, soak)
     print(text)
     if args.json:
-        args.json.write_text(json.dumps({"rss": soak.rss, "loads": soak.loads}, indent=1))
+        args.json.write_text(json.dumps({"rss": soak.rss, "engine": soak.engine, "loads": soak.loads}, indent=1))
     sys.exit(0 if healthy else 1)
 
 
