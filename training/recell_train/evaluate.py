@@ -25,7 +25,8 @@ All metrics work on 3-D joint positions (from `recell positions`):
   smoothed by a 15-frame moving average; matched r = the largest Pearson r
   over lags of -15..15 frames; mismatched r = the mean of the same with the
   envelope circularly shifted by 12 evenly spaced offsets at least 5 s from
-  zero; gain = matched - mismatched (clips under 10.5 s have none);
+  zero; gain = matched - mismatched (clips under 10.5 s have none); over
+  several clips the mean gain, with its standard error across clips;
 - the longest frozen stretch: the longest run of frames, while the speaker
   talks, in which both wrists move slower than 2 cm/s (each wrist's speed
   smoothed by the same 15-frame moving average, so that jitter of a few
@@ -199,6 +200,11 @@ def rounded(value: float | None, digits: int) -> float | None:
     return None if value is None else round(float(value), digits)
 
 
+def standard_error(values: list[float]) -> float | None:
+    """Of the mean of `values`: how far a mean gain over these clips may be from the mean over many more."""
+    return float(np.std(values, ddof=1) / np.sqrt(len(values))) if len(values) > 1 else None
+
+
 def summary(items: list[dict], natural_hist: np.ndarray | None, wrists: list[int], upper: list[int]) -> dict:
     """Metrics over clips; each item holds positions, level (dB per frame), onsets and where the
     speaker talks (speaking, per frame)."""
@@ -221,6 +227,8 @@ def summary(items: list[dict], natural_hist: np.ndarray | None, wrists: list[int
         "coupling_matched": rounded(np.mean([c["matched"] for c in couplings]) if couplings else None, 4),
         "coupling_mismatched": rounded(np.mean([c["mismatched"] for c in couplings]) if couplings else None, 4),
         "coupling_gain": rounded(np.mean([c["gain"] for c in couplings]) if couplings else None, 4),
+        "coupling_clips": len(couplings),
+        "coupling_gain_standard_error": rounded(standard_error([c["gain"] for c in couplings]), 4),
     }
     if natural_hist is not None:
         result["hellinger_wrist_speed_vs_natural"] = round(hellinger(histogram(wrist_speeds), natural_hist), 4)
