@@ -156,7 +156,8 @@ def worker(args, url: str, sessions: int, seed: int, deadline: float, soak: Soak
         if report_path.is_file():
             soak.add_load(json.loads(report_path.read_text()))
         else:
-            soak.add_load({"errors": [f"recell load wrote no report (run {run} of worker {seed})"]})
+            missing = {"message": f"recell load wrote no report (worker {seed})", "sessions": sessions}
+            soak.add_load({"errors": [missing]})
         run += 1
 
 
@@ -172,7 +173,7 @@ def summary(args, soak: Soak) -> tuple[str, bool]:
     growth = end / warm - 1.0
     totals = {key: sum(r.get(key, 0) for _, r in soak.loads) for key in COUNTS}
     refused = sum(r.get("rejected", 0) for _, r in soak.loads)
-    failed = sum(len(r.get("errors", [])) for _, r in soak.loads) - refused
+    failed = sum(group["sessions"] for _, r in soak.loads for group in r.get("errors", [])) - refused
     lines = [
         f"{args.seconds:.0f} s, {args.sessions} sessions from {args.workers} workers, lengths {args.lengths} s",
         "",

@@ -11,7 +11,7 @@
 //! tail, which only `end` makes computable, are counted but reported apart:
 //! they come in one burst after `end`, not at the pace of the audio.
 
-use std::collections::BTreeSet;
+use std::collections::{BTreeMap, BTreeSet};
 use std::sync::Arc;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::time::Duration;
@@ -84,8 +84,9 @@ pub struct LoadReport {
     /// were sent for the audio the server received.
     #[serde(default)]
     pub drained: usize,
-    /// What went wrong, one line per failed or refused session.
-    pub errors: Vec<String>,
+    /// What went wrong with the failed and refused sessions: each distinct
+    /// message once, with how many sessions it ended, most frequent first.
+    pub errors: Vec<ErrorGroup>,
     pub frames_expected: u64,
     pub frames_received: u64,
     pub frames_missing: u64,
@@ -104,7 +105,19 @@ pub struct LoadReport {
     pub tail_max_ms: f64,
 }
 
+/// Sessions that ended with the same error message.
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq, Eq)]
+pub struct ErrorGroup {
+    pub message: String,
+    pub sessions: usize,
+}
+
 impl LoadReport {
+    /// Sessions that failed or were refused.
+    pub fn failed_sessions(&self) -> usize {
+        self.errors.iter().map(|group| group.sessions).sum()
+    }
+
     /// No errors or refusals, nothing lost, p99 within one frame.
     pub fn holds(&self) -> bool {
         self.errors.is_empty()
@@ -134,10 +147,11 @@ impl LoadReport {
             self.tail_max_ms,
             self.drained,
             self.rejected,
-            self.errors.len(),
-            self.errors
-                .first()
-                .map_or(String::new(), |e| format!(" (first: {e})"))
+            self.failed_sessions(),
+            self.errors.first().map_or(String::new(), |group| format!(
+                " (most: {} x {})",
+                group.sessions, group.message
+            ))
         )
     }
 }
@@ -211,7 +225,7 @@ fn report(plan: &LoadPlan, results: Vec<SessionResult>) -> LoadReport {
             .count(),
         rejected: results.iter().filter(|r| r.rejected).count(),
         drained: results.iter().filter(|r| r.drained).count(),
-        errors: results.iter().filter_map(|r| r.error.clone()).collect(),
+        errors: grouped(results.iter().filter_map(|r| r.error.as_deref())),
         frames_expected: expected,
         frames_received: sum(|r| r.received),
         frames_missing: expected.saturating_sub(distinct),
@@ -229,6 +243,23 @@ fn report(plan: &LoadPlan, results: Vec<SessionResult>) -> LoadReport {
             .map(|r| r.tail_seconds * 1000.0)
             .fold(0.0, f64::max),
     }
+}
+
+/// Each distinct message with its count, most frequent first (then by message).
+fn grouped<'a>(messages: impl Iterator<Item = &'a str>) -> Vec<ErrorGroup> {
+    let mut counts = BTreeMap::<&str, usize>::new();
+    for message in messages {
+        *counts.entry(message).or_default() += 1;
+    }
+    let mut groups: Vec<ErrorGroup> = counts
+        .into_iter()
+        .map(|(message, sessions)| ErrorGroup {
+            message: message.to_owned(),
+            sessions,
+        })
+        .collect();
+    groups.sort_by_key(|group| std::cmp::Reverse(group.sessions));
+    groups
 }
 
 async fn run_session(plan: &LoadPlan, progress: &Progress) -> SessionResult {
@@ -383,5 +414,28 @@ pub async fn ramp(
             (Some(g), Some(b)) if b - g > resolution.max(1) => (g + b) / 2,
             _ => return (good, runs),
         };
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn errors_are_grouped_by_message_most_frequent_first() {
+        let messages = [
+            "full",
+            "timed out",
+            "full",
+            "bad audio",
+            "timed out",
+            "full",
+        ];
+        let groups = grouped(messages.into_iter());
+        let summary: Vec<(&str, usize)> = groups
+            .iter()
+            .map(|g| (g.message.as_str(), g.sessions))
+            .collect();
+        assert_eq!(summary, [("full", 3), ("timed out", 2), ("bad audio", 1)]);
     }
 }
