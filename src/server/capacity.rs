@@ -4,13 +4,19 @@
 //! samples its own CPU time (every thread: the engine's and the runtime's);
 //! over the last two seconds that is its load, CPU time per second as a
 //! share of the CPUs it may use. What one more session adds to that load is
-//! timed once at startup: the share of one session in a full tick
-//! (`--max-batch` real sessions through the whole pipeline, fed 48 kHz audio,
-//! which is resampled), because a busy server's ticks are full and each
-//! further session costs one row of a full tick; a quarter more covers its
-//! work on the runtime's threads (reading audio, writing poses). A session
-//! at low counts costs more (its ticks are part-empty), but that is in the
-//! measured load, which is what the prediction starts from.
+//! the share of one session in a full tick, because a busy server's ticks
+//! are full and each further session costs one row of a full tick; a quarter
+//! more covers its work on the runtime's threads (reading audio, writing
+//! poses). The full tick is the median of the engine's own full ticks
+//! (`--max-batch` steps) of the last ten seconds once there are enough of
+//! them, since a VM's speed drifts (here by 2x within minutes), and until
+//! then one timed at startup (`--max-batch` real sessions through the whole
+//! pipeline, fed 48 kHz audio, which is resampled). The engine's ticks are
+//! wall-clock times, so on a core it shares with the runtime they include
+//! what the runtime's threads took meanwhile, which the quarter counts again:
+//! the live price errs high, on the safe side. A session at low counts
+//! costs more (its ticks are part-empty), but that is in the measured load,
+//! which is what the prediction starts from.
 //!
 //! A new session is admitted only while the load measured now, plus that
 //! share for every session the measurement does not yet show (the new one,
@@ -42,6 +48,11 @@ const SETTLING: Duration = Duration::from_millis(1500);
 /// session in a full tick: 0.0021 per session, 0.21 of that (a quarter with
 /// room to spare, benches/BENCHMARKS.md).
 const RUNTIME_PART: f64 = 0.25;
+/// How far back the engine's full ticks price a session.
+const TICK_MEMORY: Duration = Duration::from_secs(10);
+/// Full ticks within `TICK_MEMORY` before they, not the startup timing,
+/// price a session: a third of a second of a busy engine.
+const FULL_TICKS_TO_PRICE: usize = 50;
 /// How long the startup timing of a session runs.
 const BENCH_BUDGET: Duration = Duration::from_millis(200);
 /// How often the server samples its CPU time.
@@ -52,9 +63,62 @@ pub struct LoadMeter {
     cpus: f64,
     /// The most load admitted, as a share of `cpus`; 0: admission by load is off.
     max_load: f64,
-    /// What one more session adds to the load, as a share of `cpus`.
-    share: f64,
+    /// What one more session adds to the load, as a share of `cpus`, by the
+    /// startup timing.
+    startup_share: f64,
+    full_ticks: Arc<FullTicks>,
     window: Mutex<Window>,
+}
+
+/// The engine's recent full ticks, and so what a session costs in the ticks
+/// the server runs now.
+pub struct FullTicks {
+    batch: usize,
+    fps: f64,
+    recent: Mutex<VecDeque<(Instant, Duration)>>,
+}
+
+impl FullTicks {
+    /// Ticks of `batch` steps (`--max-batch`), at `fps` steps per session-second.
+    pub fn new(batch: usize, fps: f64) -> Self {
+        Self {
+            batch,
+            fps,
+            recent: Mutex::default(),
+        }
+    }
+
+    /// Counts a tick of `steps` that took `duration`, if it was full.
+    pub fn record(&self, steps: usize, duration: Duration) {
+        self.record_at(Instant::now(), steps, duration);
+    }
+
+    fn record_at(&self, at: Instant, steps: usize, duration: Duration) {
+        if steps != self.batch {
+            return;
+        }
+        let mut recent = self.recent.lock().expect("no panic while locked");
+        recent.push_back((at, duration));
+        while recent.front().is_some_and(|&(t, _)| at - t > TICK_MEMORY) {
+            recent.pop_front();
+        }
+    }
+
+    /// CPU seconds per second a session adds by the median full tick of the
+    /// last `TICK_MEMORY` before `now`, if there were enough.
+    fn session_seconds_at(&self, now: Instant) -> Option<f64> {
+        let recent = self.recent.lock().expect("no panic while locked");
+        let mut durations: Vec<Duration> = (recent.iter())
+            .filter(|&&(t, _)| now.saturating_duration_since(t) <= TICK_MEMORY)
+            .map(|&(_, d)| d)
+            .collect();
+        if durations.len() < FULL_TICKS_TO_PRICE {
+            return None;
+        }
+        let middle = durations.len() / 2;
+        let (_, median, _) = durations.select_nth_unstable(middle);
+        Some(priced(*median, self.batch, self.fps))
+    }
 }
 
 #[derive(Default)]
@@ -81,7 +145,8 @@ pub struct Reading {
     pub load: f64,
     /// Sessions whose whole cost that load includes.
     pub counted: usize,
-    /// What one more session adds, as a share of the CPUs (timed at startup).
+    /// What one more session adds, as a share of the CPUs (by the recent
+    /// full ticks, or timed at startup).
     pub share: f64,
     /// Sessions that fit within the load limit: those counted, and as many
     /// more as the room left holds at that share.
@@ -89,17 +154,24 @@ pub struct Reading {
 }
 
 impl LoadMeter {
-    /// `session_seconds`: CPU seconds per second one more session adds.
-    pub fn new(max_load: f64, session_seconds: f64) -> Self {
+    /// `session_seconds`: CPU seconds per second one more session adds, by
+    /// the startup timing; `full_ticks` take over from it.
+    pub fn new(max_load: f64, session_seconds: f64, full_ticks: Arc<FullTicks>) -> Self {
         let cpus = std::thread::available_parallelism().map_or(1, |n| n.get()) as f64;
-        Self::with_cpus(cpus, max_load, session_seconds)
+        Self::with_cpus(cpus, max_load, session_seconds, full_ticks)
     }
 
-    fn with_cpus(cpus: f64, max_load: f64, session_seconds: f64) -> Self {
+    fn with_cpus(
+        cpus: f64,
+        max_load: f64,
+        session_seconds: f64,
+        full_ticks: Arc<FullTicks>,
+    ) -> Self {
         Self {
             cpus,
             max_load,
-            share: session_seconds / cpus,
+            startup_share: session_seconds / cpus,
+            full_ticks,
             window: Mutex::new(Window::default()),
         }
     }
@@ -149,18 +221,24 @@ impl LoadMeter {
     }
 
     pub fn reading(&self) -> Reading {
+        self.reading_at(Instant::now())
+    }
+
+    fn reading_at(&self, now: Instant) -> Reading {
+        let share = (self.full_ticks.session_seconds_at(now))
+            .map_or(self.startup_share, |seconds| seconds / self.cpus);
         let window = self.window.lock().expect("no panic while locked");
         let capacity = if self.max_load == 0.0 {
             usize::MAX
         } else {
             // The epsilon keeps 0.7 / 0.0125 at 56, not 55.99... floored.
-            let room = (self.max_load - window.load) / self.share + 1e-9;
+            let room = (self.max_load - window.load) / share + 1e-9;
             (window.counted as f64 + room).max(0.0).floor() as usize
         };
         Reading {
             load: window.load,
             counted: window.counted,
-            share: self.share,
+            share,
             capacity,
         }
     }
@@ -179,8 +257,13 @@ pub fn session_seconds(model: &Arc<Model>, batch: usize) -> Result<f64, ModelErr
         samples: crate::bench::filler(RATE as usize * 4, 5),
     };
     let timing = crate::bench::pipeline(model, &speech, batch, BENCH_BUDGET)?;
-    let engine = timing.p50.as_secs_f64() / batch as f64 * model.bundle.fps;
-    Ok(engine * (1.0 + RUNTIME_PART))
+    Ok(priced(timing.p50, batch, model.bundle.fps))
+}
+
+/// CPU seconds per second of a session whose steps run in ticks of `batch`
+/// taking `tick`, one step per frame, with the runtime's part on top.
+fn priced(tick: Duration, batch: usize, fps: f64) -> f64 {
+    tick.as_secs_f64() / batch as f64 * fps * (1.0 + RUNTIME_PART)
 }
 
 /// CPU time used by every thread of this process so far.
@@ -220,10 +303,16 @@ mod tests {
         }
     }
 
+    /// A meter with no full tick seen yet (ticks of 8 steps at 30 fps).
+    fn fresh_meter(cpus: f64, max_load: f64, session_seconds: f64) -> LoadMeter {
+        let full_ticks = Arc::new(FullTicks::new(8, 30.0));
+        LoadMeter::with_cpus(cpus, max_load, session_seconds, full_ticks)
+    }
+
     #[test]
     fn a_fresh_server_admits_by_the_startup_share() {
         // One CPU, a limit of 70 %, a session adding 1.25 % of it: 56 fit.
-        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.0125);
+        let meter = fresh_meter(1.0, 0.7, 0.0125);
         assert_eq!(meter.reading().capacity, 56);
         assert!(meter.admits(0) && meter.admits(55));
         assert!(!meter.admits(56));
@@ -233,7 +322,7 @@ mod tests {
     fn the_room_left_by_the_measured_load_holds_more_at_the_share() {
         // Two CPUs, 20 sessions using 0.6 CPU seconds per second (30 %): the
         // remaining 40 % holds 40 more at 1 % (2 % of one CPU) each.
-        let meter = LoadMeter::with_cpus(2.0, 0.7, 0.02);
+        let meter = fresh_meter(2.0, 0.7, 0.02);
         feed(&meter, Instant::now(), (0.0, 4.0), 0.6, 20);
         let reading = meter.reading();
         assert!((reading.load - 0.3).abs() < 1e-9, "{reading:?}");
@@ -245,7 +334,7 @@ mod tests {
     fn sessions_opened_within_the_settling_time_are_charged_in_full() {
         // 20 sessions for 4 s, then 30 for the last second: the load does
         // not show the 10 new ones yet, so they count at the startup share.
-        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.01);
+        let meter = fresh_meter(1.0, 0.7, 0.01);
         let origin = Instant::now();
         feed(&meter, origin, (0.0, 4.0), 0.3, 20);
         feed(&meter, origin, (4.25, 5.0), 0.3, 30);
@@ -258,7 +347,7 @@ mod tests {
 
     #[test]
     fn a_load_over_the_limit_holds_fewer_than_are_open() {
-        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.01);
+        let meter = fresh_meter(1.0, 0.7, 0.01);
         feed(&meter, Instant::now(), (0.0, 4.0), 0.9, 50);
         assert_eq!(meter.reading().capacity, 30);
         assert!(!meter.admits(30) && !meter.admits(49));
@@ -269,7 +358,7 @@ mod tests {
         // Ten sessions loaded the CPU to 72 % and eight of them have just
         // ended: the two left are under the capacity of 8, but the load of
         // the window is still over the limit.
-        let meter = LoadMeter::with_cpus(1.0, 0.7, 0.01);
+        let meter = fresh_meter(1.0, 0.7, 0.01);
         feed(&meter, Instant::now(), (0.0, 4.0), 0.72, 10);
         let reading = meter.reading();
         assert_eq!(reading.capacity, 8, "{reading:?}");
@@ -278,8 +367,43 @@ mod tests {
     }
 
     #[test]
+    fn enough_full_ticks_price_a_session_instead_of_the_startup_timing() {
+        // Ticks of 8 steps taking 4 ms at 30 fps: 15 ms of CPU per second per
+        // session, 18.75 ms with the runtime's part; on one CPU at 70 %, 37
+        // sessions fit, where the startup timing (1 %) let 70 in.
+        let meter = fresh_meter(1.0, 0.7, 0.01);
+        let origin = Instant::now();
+        let tick = Duration::from_millis(4);
+        for index in 0..FULL_TICKS_TO_PRICE {
+            let at = origin + Duration::from_millis(7 * index as u64);
+            meter.full_ticks.record_at(at, 8, tick);
+            meter.full_ticks.record_at(at, 5, 4 * tick);
+        }
+        let at = |seconds: u64| origin + Duration::from_secs(seconds);
+        let priced = meter.reading_at(at(1));
+        assert!((priced.share - 0.01875).abs() < 1e-12, "{priced:?}");
+        assert_eq!(priced.capacity, 37);
+        // Ten seconds without a full tick: the startup timing again.
+        assert_eq!(meter.reading_at(at(11)).capacity, 70);
+    }
+
+    #[test]
+    fn fewer_full_ticks_than_enough_leave_the_startup_timing() {
+        let meter = fresh_meter(1.0, 0.7, 0.01);
+        let origin = Instant::now();
+        for index in 1..FULL_TICKS_TO_PRICE {
+            let at = origin + Duration::from_millis(7 * index as u64);
+            meter.full_ticks.record_at(at, 8, Duration::from_millis(4));
+        }
+        assert_eq!(
+            meter.reading_at(origin + Duration::from_secs(1)).share,
+            0.01
+        );
+    }
+
+    #[test]
     fn zero_turns_admission_by_load_off() {
-        let meter = LoadMeter::with_cpus(1.0, 0.0, 0.06);
+        let meter = fresh_meter(1.0, 0.0, 0.06);
         feed(&meter, Instant::now(), (0.0, 3.0), 1.0, 10);
         assert!(meter.admits(100_000));
     }

@@ -108,8 +108,9 @@ pub struct Limits {
     pub max_sessions: usize,
     /// Admission by measured load: a new session is refused with
     /// `server_full` (and `/readyz` answers 503) when the load measured now,
-    /// plus what each session not yet in it adds (timed at startup in a full
-    /// tick), would load the CPUs the server may use beyond this fraction.
+    /// plus what each session not yet in it adds (its row of a full tick: the
+    /// engine's recent full ticks, or one timed at startup until there are
+    /// enough), would load the CPUs the server may use beyond this fraction.
     /// 0 turns it off.
     #[arg(long, env = "RECELL_MAX_CPU_LOAD", default_value_t = 0.7)]
     pub max_cpu_load: f64,

@@ -184,7 +184,7 @@ impl Metrics {
         let load =
             "CPU time per second over the last 2 s, as a share of the CPUs the server may use";
         registry.register("cpu_load", load, self.cpu_load.clone());
-        let capacity = "Sessions the measured load admits (--max-cpu-load, each further one at its startup-timed share)";
+        let capacity = "Sessions the measured load admits (--max-cpu-load, each further one at its row of a full tick)";
         registry.register("session_capacity", capacity, self.session_capacity.clone());
     }
 

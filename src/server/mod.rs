@@ -48,8 +48,8 @@ pub use config::{Limits, LogFormat, ServerConfig};
 pub use metrics::Metrics;
 pub use models::{BundleDir, NamedModel};
 
-use crate::engine::EngineOptions;
-use capacity::LoadMeter;
+use crate::engine::{EngineOptions, TickObserver};
+use capacity::{FullTicks, LoadMeter};
 use models::Models;
 
 /// Where the server is in its life.
@@ -83,10 +83,15 @@ pub async fn run(
 ) -> anyhow::Result<()> {
     config.check().map_err(anyhow::Error::msg)?;
     let metrics = Arc::new(Metrics::new());
+    let fps = models.first().map_or(30.0, |named| named.model.bundle.fps);
+    let full_ticks = Arc::new(FullTicks::new(config.max_batch, fps));
     let options = EngineOptions {
         threads: config.engine_threads,
         batching: config.batching(),
-        observer: metrics.clone(),
+        observer: Arc::new(TickObservers {
+            metrics: metrics.clone(),
+            full_ticks: full_ticks.clone(),
+        }),
     };
     let models = Models::start(models, &config, &options)?;
     let web = web_dir(config.web.as_deref());
@@ -97,7 +102,7 @@ pub async fn run(
     );
     let state = Arc::new(AppState {
         slots: Arc::new(Semaphore::new(config.limits.max_sessions)),
-        load: LoadMeter::new(config.limits.max_cpu_load, session_seconds),
+        load: LoadMeter::new(config.limits.max_cpu_load, session_seconds, full_ticks),
         phase: watch::Sender::new(Phase::Serving),
         models,
         instance: instance_id(),
@@ -130,6 +135,24 @@ pub async fn run(
     wait_for_sessions(&state).await;
     info!("stopped");
     Ok(())
+}
+
+/// Every engine tick goes to the metrics and, if full, to the pricing of
+/// sessions for admission.
+struct TickObservers {
+    metrics: Arc<Metrics>,
+    full_ticks: Arc<FullTicks>,
+}
+
+impl TickObserver for TickObservers {
+    fn tick(&self, steps: usize, duration: Duration) {
+        self.metrics.tick(steps, duration);
+        self.full_ticks.record(steps, duration);
+    }
+
+    fn audio_applied(&self, queued: Duration) {
+        self.metrics.audio_applied(queued);
+    }
 }
 
 /// See `capacity::session_seconds`: the dearest model's, off the runtime's
