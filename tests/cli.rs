@@ -427,3 +427,20 @@ fn generate_rotation_formats_and_bad_input() {
         "{message}"
     );
 }
+
+#[test]
+fn bundle_info_reports_each_shipped_bundles_timing_as_the_library_computes_it() {
+    for name in ["default", "low-latency"] {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR"))
+            .join("models")
+            .join(name);
+        let output = recell(&["bundle-info", "--bundle", path_str(&dir)]);
+        assert!(output.status.success(), "{}", stderr(&output));
+        let info: serde_json::Value = serde_json::from_slice(&output.stdout).unwrap();
+        let bundle = recell::model::Bundle::load(&dir).unwrap();
+        assert_eq!(info["name"], bundle.name.as_str());
+        assert_eq!(info["latency_frames"], bundle.latency_frames());
+        assert_eq!(info["window"]["future"], bundle.future);
+        assert_eq!(info["smoothing"]["lookahead"], bundle.smoothing.lookahead);
+    }
+}

@@ -12,7 +12,7 @@ use clients::{
     StreamOutputs, list_input_devices, load, load_plan, stream_and_save, stream_microphone,
 };
 use offline::{
-    FrameSource, GenerateInput, bench, bvh_info, bvh_write, convert_dataset, features,
+    FrameSource, GenerateInput, bench, bundle_info, bvh_info, bvh_write, convert_dataset, features,
     generate_poses, positions,
 };
 use serve::{async_runtime, serve};
@@ -107,6 +107,14 @@ pub enum Command {
     BvhInfo {
         /// The BVH file.
         file: PathBuf,
+    },
+    /// Describe a model bundle as JSON: its name, frame rate, window,
+    /// smoothing and the latency the server gives its poses (frames and
+    /// milliseconds), as `GET /v1/model` reports them.
+    BundleInfo {
+        /// The model bundle folder. Default: the default model.
+        #[arg(long, env = "RECELL_BUNDLE")]
+        bundle: Option<PathBuf>,
     },
     /// Write a BVH file from a float32/float64 .npy of frames: either raw
     /// channel values or pose features as `recell dataset` writes them.
@@ -311,6 +319,7 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             quiet,
         } => convert_dataset(&genea_dir, &output, quiet),
         Command::BvhInfo { file } => bvh_info(&file),
+        Command::BundleInfo { bundle } => bundle_info(bundle.as_deref()),
         Command::BvhWrite {
             skeleton,
             channels,

@@ -12,7 +12,7 @@ use crate::audio::{MfccConfig, read_wav};
 use crate::dataset::{self, Progress};
 use crate::error::{FileError, create_file};
 use crate::features::SpeechFeatures;
-use crate::model::{Model, default_bundle_dir};
+use crate::model::{Bundle, Model, default_bundle_dir};
 use crate::motion::kinematics::joint_positions;
 use crate::motion::pose::{frame_from_pose_features, pose_feature_count};
 use crate::motion::retarget::Retargeter;
@@ -226,6 +226,13 @@ pub(super) fn convert_dataset(root: &Path, output: &Path, quiet: bool) -> anyhow
         manifest.speech_columns.text + 1
     );
     Ok(())
+}
+
+pub(super) fn bundle_info(bundle: Option<&Path>) -> anyhow::Result<()> {
+    let bundle = Bundle::load(&bundle_or_default(bundle)?)?;
+    let mut description = bundle.timing();
+    description.insert("name".to_owned(), bundle.name.into());
+    print_stdout(&format!("{:#}\n", serde_json::Value::Object(description)))
 }
 
 pub(super) fn bvh_info(file: &Path) -> anyhow::Result<()> {

@@ -8,6 +8,7 @@ use std::ops::Range;
 use std::path::{Path, PathBuf};
 
 use serde::Deserialize;
+use serde_json::json;
 
 use super::ModelError;
 use crate::audio::{MfccConfig, MfccPlan};
@@ -237,6 +238,28 @@ impl Bundle {
     /// `latency_frames` in milliseconds.
     pub fn latency_ms(&self) -> f64 {
         1000.0 * self.latency_frames() as f64 / self.fps
+    }
+
+    /// How the poses are timed, for descriptions (`GET /v1/model`, `recell
+    /// bundle-info`): frame rate, window, smoothing and the latency that
+    /// follows from them.
+    pub fn timing(&self) -> serde_json::Map<String, serde_json::Value> {
+        let smoothing = &self.smoothing;
+        let fields = [
+            ("fps", json!(self.fps)),
+            ("latency_frames", json!(self.latency_frames())),
+            ("latency_ms", json!(self.latency_ms())),
+            ("window", json!({"past": self.past, "future": self.future})),
+            (
+                "smoothing",
+                json!({"window": smoothing.window, "order": smoothing.order,
+                       "lookahead": smoothing.lookahead}),
+            ),
+        ];
+        fields
+            .map(|(key, value)| (key.to_owned(), value))
+            .into_iter()
+            .collect()
     }
 
     pub fn graph_path(&self, spec: &GraphSpec) -> PathBuf {

@@ -209,19 +209,10 @@ fn document(served: &[Served]) -> String {
 
 fn describe(name: &str, model: &Model, targets: &Targets, skeleton: &Value) -> Value {
     let bundle = &model.bundle;
-    json!({
+    let Value::Object(fields) = json!({
         "name": name,
         "bundle_name": bundle.name,
         "protocol": PROTOCOL,
-        "fps": bundle.fps,
-        "latency_frames": bundle.latency_frames(),
-        "latency_ms": bundle.latency_ms(),
-        "window": {"past": bundle.past, "future": bundle.future},
-        "smoothing": {
-            "window": bundle.smoothing.window,
-            "order": bundle.smoothing.order,
-            "lookahead": bundle.smoothing.lookahead,
-        },
         "model_sample_rate": bundle.audio.sample_rate,
         "vocabulary": bundle.vocabulary.symbols(),
         "rotation_formats": RotationFormat::ALL.map(RotationFormat::name),
@@ -229,7 +220,12 @@ fn describe(name: &str, model: &Model, targets: &Targets, skeleton: &Value) -> V
         "targets": targets.describe(),
         "provenance": bundle.provenance,
         "metrics": bundle.metrics,
-    })
+    }) else {
+        unreachable!("json! of an object literal is an object")
+    };
+    let mut description = bundle.timing();
+    description.extend(fields);
+    Value::Object(description)
 }
 
 #[cfg(test)]

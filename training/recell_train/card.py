@@ -12,7 +12,7 @@ import shutil
 from collections import Counter
 from pathlib import Path
 
-from recell_train.latency import latency_frames, smoothing_lookahead
+from recell_train import recell
 
 METRIC_ROWS = [
     ("acceleration_cm_s2", "average acceleration, upper body (cm/s²)"),
@@ -136,15 +136,15 @@ def selection_line(provenance: dict) -> str:
     )
 
 
-def lookahead_section(description: dict, latency_table: Path | None) -> str:
-    """How far the model looks ahead and what its poses wait for; the table of all bundles if given."""
-    window, smoothing = description["window"], description["smoothing"]
-    frames = latency_frames(description)
+def lookahead_section(timing: dict, latency_table: Path | None) -> str:
+    """How far the model looks ahead and what its poses wait for (`recell.bundle_timing`); the table of
+    all bundles if given."""
+    window, smoothing, frames = timing["window"], timing["smoothing"], timing["latency_frames"]
     text = (
         f"The model reads {window['past']} frames of speech before each frame and {window['future']} after it; "
         f"its poses are smoothed by a Savitzky–Golay filter of {smoothing['window']} frames and order "
-        f"{smoothing['order']} that reads {smoothing_lookahead(description)} frames ahead. So a pose leaves "
-        f"{frames} frames ({1000 * frames / description['fps']:.0f} ms) after the end of its frame's audio, plus "
+        f"{smoothing['order']} that reads {smoothing['lookahead']} frames ahead. So a pose leaves "
+        f"{frames} frames ({timing['latency_ms']:.0f} ms) after the end of its frame's audio, plus "
         "what the server adds (`latency_frames` in `ready` and `GET /v1/model`)."
     )
     if latency_table is not None:
@@ -158,6 +158,7 @@ def lookahead_section(description: dict, latency_table: Path | None) -> str:
 
 def write_card(bundle: Path, corpus_dir: Path, run: Path | None, latency_table: Path | None = None) -> Path:
     description = json.loads((bundle / "bundle.json").read_text())
+    timing = recell.bundle_timing(bundle)
     metrics = json.loads((bundle / "metrics.json").read_text())
     corpus = json.loads((corpus_dir / "corpus.json").read_text())
     provenance = description["provenance"]
@@ -227,12 +228,12 @@ motion follows its own speech.
 {speech_section(bundle, corpus)}
 
 ## Lookahead and latency
-{lookahead_section(description, latency_table)}
+{lookahead_section(timing, latency_table)}
 
 ## Limits
 - Synthetic voices and procedural motion only: expect the generator's gesture repertoire, not human variety.
 - English text features (characters seen in the synthetic transcripts); other characters become UNK.
-- Poses trail the speech by {latency_frames(description)} frames (*Lookahead and latency*); send the audio
+- Poses trail the speech by {timing["latency_frames"]} frames (*Lookahead and latency*); send the audio
   ahead of playback where it is known in advance (TTS), or choose a model that looks less far ahead.
 """
     path = bundle / "MODEL_CARD.md"

@@ -1,10 +1,10 @@
 """python -m recell_train.latency BUNDLE... [-o TABLE.md]: the latency table of issue 18, one row per
 bundle: how far it looks ahead (its window's future frames, its smoothing's lookahead, the algorithmic
-latency that follows, in frames and milliseconds) against what that costs in motion, from the bundle's
-evaluations (metrics.json of `evaluate --data`, speech-metrics.json of `evaluate --speech`): wrist speed
-while the speaker talks, jerk, coupling gain and the longest frozen stretch, with the transcript and
-audio only, on the held-out synthetic clips and on the real recordings. The same table goes into
-training/README.md and the model cards (`card --latency-table`)."""
+latency that follows, in frames and milliseconds, as `recell bundle-info` computes it) against what that
+costs in motion, from the bundle's evaluations (metrics.json of `evaluate --data`, speech-metrics.json of
+`evaluate --speech`): wrist speed while the speaker talks, jerk, coupling gain and the longest frozen
+stretch, with the transcript and audio only, on the held-out synthetic clips and on the real recordings.
+The same table goes into training/README.md and the model cards (`card --latency-table`)."""
 
 from __future__ import annotations
 
@@ -12,9 +12,7 @@ import argparse
 import json
 from pathlib import Path
 
-# Frames past t that step t needs: at least the poses its latent decodes beyond t (src/model/bundle.rs,
-# `step_reach`).
-POSES_PER_LATENT = 3
+from recell_train import recell
 
 COLUMNS = [
     ("wrist_speed_speaking_cm_s", "wrist speed while talking, cm/s"),
@@ -29,38 +27,23 @@ EVALUATIONS = [
 ]
 
 
-def smoothing_lookahead(description: dict) -> int:
-    """Frames the bundle's smoothing reads ahead; bundles from before it was a setting say nothing and
-    have the centred filter (as the server reads them)."""
-    smoothing = description["smoothing"]
-    return smoothing.get("lookahead", smoothing["window"] // 2)
-
-
-def latency_frames(description: dict) -> int:
-    """The latency the server computes for the bundle (`Bundle::latency_frames`; the MFCC window of the
-    bundles here reaches no further than its own frame)."""
-    future = description["window"]["future"]
-    return max(future, POSES_PER_LATENT - 1) + smoothing_lookahead(description)
-
-
 def pair(values: dict, key: str, modes: tuple[str, str]) -> str:
     return " / ".join("–" if values[mode].get(key) is None else f"{values[mode][key]:g}" for mode in modes)
 
 
 def row(bundle: Path) -> str:
-    description = json.loads((bundle / "bundle.json").read_text())
-    window, smoothing = description["window"], description["smoothing"]
-    frames = latency_frames(description)
+    timing = recell.bundle_timing(bundle)
+    smoothing, frames = timing["smoothing"], timing["latency_frames"]
     cells = [
-        str(window["future"]),
-        f"SG({smoothing['window']}, {smoothing['order']}), {smoothing_lookahead(description)} ahead",
-        f"{frames} ({1000 * frames / description['fps']:.0f} ms)",
+        str(timing["window"]["future"]),
+        f"SG({smoothing['window']}, {smoothing['order']}), {smoothing['lookahead']} ahead",
+        f"{frames} ({timing['latency_ms']:.0f} ms)",
     ]
     for file, _, modes in EVALUATIONS:
         path = bundle / file
         values = json.loads(path.read_text()) if path.is_file() else None
         cells += [pair(values, key, modes) if values else "not evaluated" for key, _ in COLUMNS]
-    return f"| `{description['name']}` | " + " | ".join(cells) + " |"
+    return f"| `{timing['name']}` | " + " | ".join(cells) + " |"
 
 
 def truth_row(bundles: list[Path]) -> list[str]:

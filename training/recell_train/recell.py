@@ -4,6 +4,7 @@ positions, so that Python never parses or writes those formats itself."""
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -42,6 +43,12 @@ def run(*args: str | Path) -> str:
         if line.startswith("warning:"):
             print(line, file=sys.stderr)
     return result.stdout
+
+
+def bundle_timing(bundle: Path) -> dict:
+    """The bundle's name, frame rate, window, smoothing and the latency of its poses, as the server
+    computes them (`recell bundle-info`)."""
+    return json.loads(run("bundle-info", "--bundle", bundle))
 
 
 def write_bvh(channels: np.ndarray, skeleton: Path, output: Path, fps: float = 30.0) -> None:

@@ -10,9 +10,9 @@ from pathlib import Path
 import jsonschema
 import pytest
 
+from recell_train import recell
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, parity
 from recell_train.infer import speech_features
-from recell_train.latency import latency_frames
 from recell_train.reference import Trained
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -45,6 +45,5 @@ def test_the_bundle_is_small_and_documented(bundle):
     metrics = json.loads((bundle / "metrics.json").read_text())
     assert "synthetic" in card.lower()
     assert str(metrics["with_transcript"]["jerk_cm_s3"]) in card
-    description = json.loads((bundle / "bundle.json").read_text())
-    frames = latency_frames(description)
-    assert f"leaves {frames} frames ({1000 * frames / description['fps']:.0f} ms)" in card
+    timing = recell.bundle_timing(bundle)
+    assert f"leaves {timing['latency_frames']} frames ({timing['latency_ms']:.0f} ms)" in card
