@@ -21,9 +21,9 @@ It exits 1 if a frame was lost, duplicated or out of order, if a session
 failed or was refused, or if RSS at the end exceeds RSS after the warmup by
 more than --rss-tolerance. The hour of benches/BENCHMARKS.md:
 
-    python3 benches/soak.py --seconds 3600 --warmup 300 --sessions 35 --workers 5 \\
+    python3 benches/soak.py --seconds 3600 --warmup 300 --sessions 28 --workers 5 \\
         --server-cpus 0 --load-cpus 1 --serve-flags "--max-cpu-load 0" \\
-        --json benches/results/soak-3600.json
+        --json benches/results/soak-3600-28-s16.json
 
 scripts/test runs a 60-second version.
 """
