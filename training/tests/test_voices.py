@@ -37,7 +37,7 @@ def test_excerpts_are_stored_under_their_names_and_each_is_checked(tmp_path, mon
     files = {"trñ00.wav": b"first", "dev00.wav": b"second"}
     sdist = sdist_with(tmp_path, files)
     monkeypatch.setattr(voices, "SDIST_SHA256", digest(sdist.read_bytes()))
-    recorded = {"trñ00.wav": ("trn00.wav", digest(b"first")), "dev00.wav": ("dev00.wav", digest(b"other"))}
+    recorded = {"trñ00.wav": digest(b"first"), "dev00.wav": digest(b"other")}
     monkeypatch.setattr(voices, "EXCERPTS", recorded)
     out = tmp_path / "out"
     out.mkdir()

@@ -17,11 +17,10 @@ from tqdm import tqdm
 from recell_train import recell
 
 from .corpus import ClipPlan
-from .real import training_recordings
+from .real import DEFAULT_REAL_SPEECH, training_recordings
 from .writer import init_worker, write_clip
 
 DEFAULT_SKELETON = recell.PROJECT_ROOT.parent / "shared" / "reference" / "genea2022-skeleton.json"
-DEFAULT_REAL_SPEECH = recell.PROJECT_ROOT.parent / "shared" / "data" / "speech-real"
 
 
 def main(argv: list[str] | None = None) -> None:

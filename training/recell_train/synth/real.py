@@ -21,9 +21,12 @@ from pathlib import Path
 import numpy as np
 import soundfile
 
+from recell_train import recell
+
 from .prosody import speech_threshold
 from .tts import Utterance, Word
 
+DEFAULT_REAL_SPEECH = recell.PROJECT_ROOT.parent / "shared" / "data" / "speech-real"
 HOP_SECONDS = 0.01  # voice activity is judged per 10 ms
 ABOVE_FLOOR_DB, BELOW_PEAK_DB = 6.0, 35.0  # voiced: this far above the noise floor, this close to the loud frames
 BRIDGE_SECONDS = 0.05  # dips shorter than this stay inside a voiced stretch
