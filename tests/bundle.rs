@@ -41,6 +41,18 @@ fn an_intact_copy_loads() {
 }
 
 #[test]
+fn a_level_normaliser_loads_and_a_bad_one_is_named() {
+    let level = serde_json::to_value(recell::audio::LevelConfig::default()).unwrap();
+    let dir = edited(|b, _| b["audio"]["level"] = level.clone());
+    Model::load(dir.path(), &[1]).unwrap();
+    let message = refusal(|b, _| {
+        b["audio"]["level"] = level.clone();
+        b["audio"]["level"]["window_seconds"] = json!(0.0);
+    });
+    assert_names(&message, &["field audio", "level.window_seconds", "not 0"]);
+}
+
+#[test]
 fn a_missing_bundle_is_named() {
     let message = Model::load(Path::new("no/such/bundle"), &[1])
         .unwrap_err()

@@ -152,6 +152,38 @@ fn dataset_converts_a_genea_folder() {
 }
 
 #[test]
+fn dataset_normalises_the_level_when_asked_and_says_so_in_its_manifest() {
+    let dir = tempfile::tempdir().unwrap();
+    let genea = dir.path().join("genea");
+    genea_folder(&genea, &standard_clips());
+    let (plain, levelled) = (dir.path().join("plain"), dir.path().join("levelled"));
+    for (out, flags) in [(&plain, &[][..]), (&levelled, &["--normalise-level"][..])] {
+        let args = [
+            &["dataset", path_str(&genea), "-o", path_str(out), "--quiet"][..],
+            flags,
+        ]
+        .concat();
+        let output = recell(&args);
+        assert!(output.status.success(), "{}", stderr(&output));
+    }
+    let level_of = |out: &Path| {
+        let manifest: serde_json::Value =
+            serde_json::from_str(&std::fs::read_to_string(out.join("manifest.json")).unwrap())
+                .unwrap();
+        manifest["mfcc"].get("level").cloned()
+    };
+    assert_eq!(level_of(&plain), None);
+    assert_eq!(
+        level_of(&levelled),
+        Some(serde_json::to_value(recell::audio::LevelConfig::default()).unwrap())
+    );
+    let [a, b] = [&plain, &levelled]
+        .map(|out| Matrix::read_npy(&out.join("val/val_mary.speech.npy")).unwrap());
+    assert!((0..a.rows()).all(|r| a.row(r)[1..] == b.row(r)[1..]));
+    assert!((0..a.rows()).any(|r| a.row(r)[0] != b.row(r)[0]));
+}
+
+#[test]
 fn dataset_vocabulary_feeds_features() {
     let dir = tempfile::tempdir().unwrap();
     let (genea, out) = (dir.path().join("genea"), dir.path().join("arrays"));
@@ -179,6 +211,45 @@ fn dataset_vocabulary_feeds_features() {
         Matrix::read_npy(&features).unwrap(),
         Matrix::read_npy(&out.join("trn/trn_bobby.speech.npy")).unwrap()
     );
+}
+
+/// A copy of the default bundle whose `audio` normalises the level.
+fn bundle_with_level(dir: &Path) -> std::path::PathBuf {
+    let copy = dir.join("bundle");
+    std::fs::create_dir(&copy).unwrap();
+    for entry in std::fs::read_dir("models/default").unwrap() {
+        let path = entry.unwrap().path();
+        std::fs::copy(&path, copy.join(path.file_name().unwrap())).unwrap();
+    }
+    let description = copy.join("bundle.json");
+    let mut bundle: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&description).unwrap()).unwrap();
+    bundle["audio"]["level"] = serde_json::to_value(recell::audio::LevelConfig::default()).unwrap();
+    std::fs::write(&description, bundle.to_string()).unwrap();
+    copy
+}
+
+#[test]
+fn features_follow_a_bundles_audio_settings() {
+    let dir = tempfile::tempdir().unwrap();
+    let bundle = bundle_with_level(dir.path());
+    let (of_bundle, of_dataset) = (dir.path().join("a.npy"), dir.path().join("b.npy"));
+    let vocab = bundle.join("vocab.json");
+    for args in [
+        ["--bundle", path_str(&bundle), "-o", path_str(&of_bundle)],
+        ["--vocab", path_str(&vocab), "-o", path_str(&of_dataset)],
+    ] {
+        let output = recell(&[&["features", MARY_WAV, "--words", MARY_WORDS][..], &args].concat());
+        assert!(output.status.success(), "{}", stderr(&output));
+    }
+    // The bundle's settings normalise the level (c0), the dataset's default does not.
+    let (a, b) = (
+        Matrix::read_npy(&of_bundle).unwrap(),
+        Matrix::read_npy(&of_dataset).unwrap(),
+    );
+    assert_eq!(a.rows(), b.rows());
+    assert!((0..a.rows()).all(|r| a.row(r)[1..] == b.row(r)[1..]));
+    assert!((0..a.rows()).any(|r| a.row(r)[0] != b.row(r)[0]));
 }
 
 #[test]
@@ -307,7 +378,14 @@ fn bvh_write_and_positions_round_trip_through_files() {
 #[test]
 fn help_explains_every_flag() {
     let text = String::from_utf8(recell(&["features", "--help"]).stdout).unwrap();
-    for flag in ["--words", "--vocab", "--output", "TextGrid", "RECELL_VOCAB"] {
+    for flag in [
+        "--words",
+        "--vocab",
+        "--bundle",
+        "--output",
+        "TextGrid",
+        "RECELL_VOCAB",
+    ] {
         assert!(text.contains(flag), "{flag} missing from\n{text}");
     }
     let text = String::from_utf8(recell(&["dataset", "--help"]).stdout).unwrap();

@@ -5,6 +5,9 @@
 //! (centre = True, power 2, Slaney mel, top_db = None) except for the dB clip
 //! relative to a whole file's maximum, which a stream cannot know.
 //!
+//! With `level` set, each frame's first coefficient then carries the slow
+//! automatic gain of [`super::level`].
+//!
 //! Frame t needs samples up to (t + 1)·hop, so a recording of n samples has
 //! ⌊n / hop⌋ frames, one per hop of audio, and no frame ever waits for the
 //! end of the stream.
@@ -15,6 +18,7 @@ use realfft::{RealFftPlanner, RealToComplex, num_complex::Complex};
 use serde::{Deserialize, Serialize};
 
 use super::AudioError;
+use super::level::{LevelConfig, LevelNormaliser};
 
 /// The MFCC settings a model was trained with (the bundle carries them).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -31,6 +35,10 @@ pub struct MfccConfig {
     pub n_mfcc: usize,
     /// Mel power below this is clamped before taking 10·log10.
     pub power_floor: f64,
+    /// The input's level normalisation, if any (`recell dataset
+    /// --normalise-level`; absent from bundles made without it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub level: Option<LevelConfig>,
 }
 
 impl Default for MfccConfig {
@@ -44,6 +52,7 @@ impl Default for MfccConfig {
             fmax: 8000.0,
             n_mfcc: 26,
             power_floor: 1e-10,
+            level: None,
         }
     }
 }
@@ -88,7 +97,10 @@ impl MfccConfig {
                 self.power_floor
             ));
         }
-        Ok(())
+        match &self.level {
+            Some(level) => level.validate(self.frames_per_second()),
+            None => Ok(()),
+        }
     }
 }
 
@@ -125,8 +137,9 @@ impl MfccPlan {
         &self.config
     }
 
-    /// The coefficients of one window of `n_fft` samples.
-    fn frame(&self, samples: &[f32], scratch: &mut Scratch, out: &mut [f32]) {
+    /// The coefficients of one window of `n_fft` samples; returns the
+    /// window's level, the mean mel power in dB.
+    fn frame(&self, samples: &[f32], scratch: &mut Scratch, out: &mut [f32]) -> f64 {
         for ((w, s), x) in scratch.windowed.iter_mut().zip(samples).zip(&self.window) {
             *w = s * x;
         }
@@ -138,6 +151,7 @@ impl MfccPlan {
             )
             .expect("buffers come from the plan");
         let floor = self.config.power_floor as f32;
+        let mut total_power = 0.0f64;
         for (log_mel, filter) in scratch.log_mel.iter_mut().zip(&self.filters) {
             let bins = &scratch.spectrum[filter.first_bin..filter.first_bin + filter.weights.len()];
             let power: f32 = bins
@@ -145,12 +159,15 @@ impl MfccPlan {
                 .zip(&filter.weights)
                 .map(|(c, w)| c.norm_sqr() * w)
                 .sum();
-            *log_mel = 10.0 * power.max(floor).log10();
+            let power = power.max(floor);
+            total_power += power as f64;
+            *log_mel = 10.0 * power.log10();
         }
         for (k, coefficient) in out.iter_mut().enumerate() {
             let row = &self.dct[k * self.config.n_mels..(k + 1) * self.config.n_mels];
             *coefficient = row.iter().zip(&scratch.log_mel).map(|(d, m)| d * m).sum();
         }
+        10.0 * (total_power / self.config.n_mels as f64).log10()
     }
 }
 
@@ -167,6 +184,7 @@ pub struct MfccStream {
     /// Samples from the start of the next frame's window on.
     window_samples: Vec<f32>,
     scratch: Scratch,
+    level: Option<LevelNormaliser>,
 }
 
 impl MfccStream {
@@ -178,11 +196,17 @@ impl MfccStream {
             fft: plan.fft.make_scratch_vec(),
             log_mel: vec![0.0; plan.config.n_mels],
         };
+        let config = &plan.config;
+        let level = config
+            .level
+            .clone()
+            .map(|level| LevelNormaliser::new(level, config.frames_per_second(), config.n_mels));
         Self {
             // The first window is centred on sample 0: half of it lies before the start.
             window_samples: vec![0.0; n_fft / 2],
             plan,
             scratch,
+            level,
         }
     }
 
@@ -199,11 +223,14 @@ impl MfccStream {
         while self.window_samples.len() - start >= n_fft {
             let at = out.len();
             out.resize(at + n_mfcc, 0.0);
-            self.plan.frame(
+            let frame_db = self.plan.frame(
                 &self.window_samples[start..start + n_fft],
                 &mut self.scratch,
                 &mut out[at..],
             );
+            if let Some(level) = &mut self.level {
+                level.apply(frame_db, &mut out[at..]);
+            }
             start += hop_length;
         }
         self.window_samples.drain(..start);

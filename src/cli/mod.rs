@@ -12,8 +12,8 @@ use clients::{
     StreamOutputs, list_input_devices, load, load_plan, stream_and_save, stream_microphone,
 };
 use offline::{
-    FrameSource, GenerateInput, bench, bundle_info, bvh_info, bvh_write, convert_dataset, features,
-    generate_poses, positions,
+    FeatureSettings, FrameSource, GenerateInput, bench, bundle_info, bvh_info, bvh_write,
+    convert_dataset, features, generate_poses, positions,
 };
 use serve::{async_runtime, serve};
 
@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 
 use clap::{Parser, Subcommand};
 
-use crate::audio::read_wav;
+use crate::audio::{LevelConfig, MfccConfig, read_wav};
 use crate::client::stream::{Audio, StreamPlan};
 use crate::server::ServerConfig;
 use crate::stream::RotationFormat;
@@ -85,6 +85,11 @@ pub enum Command {
         /// vocab.json). Default: space, apostrophe, hyphen, digits and a-z.
         #[arg(long, env = "RECELL_VOCAB")]
         vocab: Option<PathBuf>,
+        /// Compute the features the way this model bundle expects them: its
+        /// MFCC and level settings (`audio` in bundle.json) and its
+        /// vocabulary. Without it: `recell dataset`'s defaults.
+        #[arg(long, conflicts_with = "vocab")]
+        bundle: Option<PathBuf>,
         /// Where to write the .npy file.
         #[arg(short, long)]
         output: PathBuf,
@@ -102,6 +107,11 @@ pub enum Command {
         /// Print only warnings and the summary, not a line per clip.
         #[arg(short, long)]
         quiet: bool,
+        /// Normalise the speech level before the MFCC's c0 (a slow causal
+        /// gain; src/audio/level.rs). A model trained on it carries the
+        /// setting in its bundle, so sessions do the same.
+        #[arg(long)]
+        normalise_level: bool,
     },
     /// Describe a BVH file: joints, channels, frames, frame rate, duration.
     BvhInfo {
@@ -311,13 +321,29 @@ pub fn run(cli: Cli) -> anyhow::Result<()> {
             audio,
             words,
             vocab,
+            bundle,
             output,
-        } => features(&audio, words.as_deref(), vocab.as_deref(), &output),
+        } => {
+            let settings = match &bundle {
+                Some(dir) => FeatureSettings::Bundle(dir),
+                None => FeatureSettings::Dataset {
+                    vocab: vocab.as_deref(),
+                },
+            };
+            features(&audio, words.as_deref(), settings, &output)
+        }
         Command::Dataset {
             genea_dir,
             output,
             quiet,
-        } => convert_dataset(&genea_dir, &output, quiet),
+            normalise_level,
+        } => {
+            let mfcc = MfccConfig {
+                level: normalise_level.then(LevelConfig::default),
+                ..Default::default()
+            };
+            convert_dataset(&genea_dir, &output, mfcc, quiet)
+        }
         Command::BvhInfo { file } => bvh_info(&file),
         Command::BundleInfo { bundle } => bundle_info(bundle.as_deref()),
         Command::BvhWrite {

@@ -148,16 +148,36 @@ pub(super) fn write_jsonl(poses: &[Pose], output: &Path) -> Result<(), FileError
         .map_err(|e| FileError::io(output, e))
 }
 
+/// Where `recell features` takes its MFCC settings and vocabulary from.
+pub(super) enum FeatureSettings<'a> {
+    /// A bundle's own (`audio` in bundle.json and its vocabulary).
+    Bundle(&'a Path),
+    /// A new dataset's: the default MFCC, and this vocabulary or the default.
+    Dataset { vocab: Option<&'a Path> },
+}
+
+impl FeatureSettings<'_> {
+    fn load(&self) -> anyhow::Result<SpeechFeatures> {
+        let (config, vocabulary) = match self {
+            Self::Bundle(dir) => {
+                let bundle = Bundle::load(dir)?;
+                (bundle.audio, bundle.vocabulary)
+            }
+            Self::Dataset { vocab: Some(path) } => (MfccConfig::default(), Vocabulary::load(path)?),
+            Self::Dataset { vocab: None } => (MfccConfig::default(), Vocabulary::default_english()),
+        };
+        Ok(SpeechFeatures::new(config, vocabulary)?)
+    }
+}
+
 pub(super) fn features(
     audio: &Path,
     words: Option<&Path>,
-    vocab: Option<&Path>,
+    settings: FeatureSettings,
     output: &Path,
 ) -> anyhow::Result<()> {
-    let vocabulary = match vocab {
-        Some(path) => Vocabulary::load(path)?,
-        None => Vocabulary::default_english(),
-    };
+    let features = settings.load()?;
+    let vocabulary = features.vocabulary();
     let words_file = words;
     let words: Vec<WordSpan> = match words {
         Some(path) => read_transcript(path)?,
@@ -169,7 +189,6 @@ pub(super) fn features(
         eprintln!("warning: characters outside the vocabulary, fed as UNK: {listed:?}");
     }
     let pcm = read_wav(audio)?;
-    let features = SpeechFeatures::new(MfccConfig::default(), vocabulary)?;
     let matrix = features.compute(&pcm, &words).with_context(|| {
         format!(
             "{} with {}",
@@ -192,29 +211,29 @@ pub(super) fn features(
     Ok(())
 }
 
-pub(super) fn convert_dataset(root: &Path, output: &Path, quiet: bool) -> anyhow::Result<()> {
+pub(super) fn convert_dataset(
+    root: &Path,
+    output: &Path,
+    mfcc: MfccConfig,
+    quiet: bool,
+) -> anyhow::Result<()> {
     let started = std::time::Instant::now();
     let mut warnings = 0;
-    let manifest = dataset::convert(
-        root,
-        output,
-        MfccConfig::default(),
-        &mut |event| match event {
-            Progress::Clip { done, total, clip } if !quiet => eprintln!(
-                "[{done:>width$}/{total}] {}/{}: {:.1} s, {} frames",
-                clip.split,
-                clip.name,
-                clip.audio_seconds,
-                clip.frames,
-                width = total.to_string().len()
-            ),
-            Progress::Clip { .. } => {}
-            Progress::Warning(message) => {
-                warnings += 1;
-                eprintln!("warning: {message}");
-            }
-        },
-    )?;
+    let manifest = dataset::convert(root, output, mfcc, &mut |event| match event {
+        Progress::Clip { done, total, clip } if !quiet => eprintln!(
+            "[{done:>width$}/{total}] {}/{}: {:.1} s, {} frames",
+            clip.split,
+            clip.name,
+            clip.audio_seconds,
+            clip.frames,
+            width = total.to_string().len()
+        ),
+        Progress::Clip { .. } => {}
+        Progress::Warning(message) => {
+            warnings += 1;
+            eprintln!("warning: {message}");
+        }
+    })?;
     let seconds: f64 = manifest.clips.iter().map(|c| c.audio_seconds).sum();
     eprintln!(
         "{} clips ({:.1} min of audio) -> {} in {:.1} s; {} warnings; vocabulary of {} symbols",
