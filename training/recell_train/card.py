@@ -112,6 +112,18 @@ def quality_remark(metrics: dict) -> str:
     return remark + "."
 
 
+def level_line(audio: dict) -> str:
+    """What the bundle does to the input level (its `audio.level`, src/audio/level.rs)."""
+    level = audio.get("level")
+    if level is None:
+        return "The input level is not normalised: the model hears speech as loud as it is sent."
+    return (
+        f"The input level is normalised first, in training and serving alike (`audio.level`): a slow causal gain"
+        f" brings the speech level to {level['target_db']:g} dB mean mel power, within"
+        f" ±{level['max_gain_db']:g} dB, remembering {level['time_constant_seconds']:g} s of speech."
+    )
+
+
 def schedule(config: dict) -> str:
     zeroing = f"zeroing schedule (the fed-back latent zeroed with p = {config['feedback_probability']})"
     if config["recell_epochs"] <= config["zeroing_epochs"]:
@@ -194,6 +206,7 @@ centre over {past + 1 + future} frames ({past} past, {future} future), previous-
 Input per frame: 26 MFCC, {description["input"]["text_columns"][1] - description["input"]["text_columns"][0]}
 one-hot text columns and a transcript flag; {int(config["no_transcript_share"] * 100)} % of the training
 sub-sequences had the text and the flag zeroed, so the model also gestures from audio alone.
+{level_line(description["audio"])}
 
 ## Training
 - Auto-encoder: {config["ae_epochs"]} epochs, batch {config["ae_batch"]}; ReCell: {config["recell_epochs"]}

@@ -51,16 +51,17 @@ class Corpus:
         return [c for c in self.clips if c.split == name]
 
 
-def prepare(data: Path, work: Path) -> Path:
+def prepare(data: Path, work: Path, normalise_level: bool = False) -> Path:
     """The arrays folder for `data`: `data` itself if it holds a manifest, else
-    `recell dataset` is run on it (a GENEA-layout folder) into `work`."""
+    `recell dataset` is run on it (a GENEA-layout folder) into `work`, with
+    `--normalise-level` if asked."""
     if (data / "manifest.json").is_file():
         return data
     if not (data / "trn").is_dir():
         raise DataError(f"{data}: neither a `recell dataset` output (manifest.json) nor a GENEA folder (trn/)")
     if not (work / "manifest.json").is_file():
         print(f"converting {data} with recell dataset into {work}", flush=True)
-        recell.run("dataset", data, "-o", work)
+        recell.run("dataset", data, "-o", work, *(["--normalise-level"] if normalise_level else []))
     return work
 
 

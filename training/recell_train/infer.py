@@ -1,7 +1,7 @@
 """python -m recell_train.infer --bundle DIR AUDIO.wav [--words TSV] -o OUT.bvh
 
 Reference inference with the PyTorch model of a bundle (its weights.pt): the
-speech features come from `recell features` with the bundle's vocabulary,
+speech features come from `recell features` with the bundle's settings,
 then recell_train.reference.generate, then `recell bvh-write`. With
 --golden DIR it also writes features.npy, latents.npy and poses.npy there, the
 golden files the Rust tests compare the server against.
@@ -24,10 +24,10 @@ from recell_train.train import add_transcript_flag
 
 
 def speech_features(bundle: Path, audio: Path, words: Path | None) -> np.ndarray:
-    """The model's input for a recording: `recell features` plus the transcript flag."""
+    """The model's input for a recording: `recell features` with the bundle's settings, plus the transcript flag."""
     with tempfile.TemporaryDirectory() as scratch:
         out = Path(scratch) / "features.npy"
-        args = ["features", audio, "--vocab", bundle / "vocab.json", "-o", out]
+        args = ["features", audio, "--bundle", bundle, "-o", out]
         if words is not None:
             args += ["--words", words]
         recell.run(*args)

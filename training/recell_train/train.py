@@ -61,6 +61,9 @@ class TrainConfig:
     # units of each coefficient's spread: a microphone's or room's colouring of the voice adds a
     # constant to the cepstrum, so the model learns not to rely on the corpus's voices' timbre.
     channel_augmentation: float = 0.0
+    # `recell dataset --normalise-level`: a slow causal gain brings every voice to one speech level
+    # before c0 (src/audio/level.rs); the bundle carries it to serving. Off: run v10 (training/README.md).
+    normalise_level: bool = False
     learning_rate: float = 1e-3
     threads: int = 2
     selection_frames: int = 300  # frames of each held-out clip run freely after every epoch
@@ -502,6 +505,15 @@ def main(argv: list[str] | None = None) -> None:
         sys.exit(f"error: {error}")
 
 
+def parse_setting(kind: type, value: str):
+    """A `--set` value as its setting's type; booleans are `true` or `false`."""
+    if kind is bool:
+        if value not in ("true", "false"):
+            raise ValueError(value)
+        return value == "true"
+    return kind(value)
+
+
 def run_training(args) -> Path:
     config = TrainConfig.load(args.config) if args.config else TrainConfig()
     for assignment in args.set:
@@ -510,7 +522,7 @@ def run_training(args) -> Path:
             raise DataError(f"--set {assignment}: unknown setting {name!r}")
         kind = type(getattr(config, name))
         try:
-            parsed = kind(value)
+            parsed = parse_setting(kind, value)
         except ValueError as error:
             raise DataError(f"--set {assignment}: not a valid {kind.__name__} for {name}") from error
         config = dataclasses.replace(config, **{name: parsed})
@@ -519,7 +531,7 @@ def run_training(args) -> Path:
     if config_path.is_file() and json.loads(config_path.read_text()) != dataclasses.asdict(config):
         raise DataError(f"{config_path}: this run was started with other settings; use a new --out")
     config_path.write_text(json.dumps(dataclasses.asdict(config), indent=2) + "\n")
-    corpus = data_module.load(data_module.prepare(args.data, args.out / "arrays"))
+    corpus = data_module.load(data_module.prepare(args.data, args.out / "arrays", config.normalise_level))
     run = Run(args.out, corpus, config)
     run.resume()
     if args.ae_from is not None:

@@ -334,3 +334,5 @@ def test_a_negative_window_is_refused(run, tmp_path):
         train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "smoothing_window=8"])
     with pytest.raises(SystemExit, match="not a valid int for past_frames"):
         train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "past_frames=many"])
+    with pytest.raises(SystemExit, match="not a valid bool for normalise_level"):
+        train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "normalise_level=yes"])
