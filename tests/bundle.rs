@@ -1,27 +1,13 @@
 //! Bundles that are damaged or inconsistent are refused with a message that
 //! names the field or file; the checks run on copies of the default bundle.
 
+mod cli_support;
+
 use std::path::Path;
 
+use cli_support::edited_default_bundle as edited;
 use recell::model::Model;
 use serde_json::{Value, json};
-
-/// A copy of models/default with `edit` applied to its bundle.json.
-fn edited(edit: impl FnOnce(&mut Value, &Path)) -> tempfile::TempDir {
-    let dir = tempfile::tempdir().unwrap();
-    for entry in std::fs::read_dir("models/default").unwrap() {
-        let entry = entry.unwrap();
-        let name = entry.file_name();
-        if name != "weights.pt" && !name.to_string_lossy().ends_with(".png") {
-            std::fs::copy(entry.path(), dir.path().join(name)).unwrap();
-        }
-    }
-    let path = dir.path().join("bundle.json");
-    let mut bundle: Value = serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
-    edit(&mut bundle, dir.path());
-    std::fs::write(&path, serde_json::to_string(&bundle).unwrap()).unwrap();
-    dir
-}
 
 fn refusal(edit: impl FnOnce(&mut Value, &Path)) -> String {
     let dir = edited(edit);

@@ -8,8 +8,8 @@ mod cli_support;
 use std::path::Path;
 
 use cli_support::{
-    BOBBY_WAV, BOBBY_WORDS, GENEA_REST, MARY_WAV, MARY_WORDS, failure, genea_folder, genea_motion,
-    path_str, recell, standard_clips, stderr, tsv_of, write,
+    BOBBY_WAV, BOBBY_WORDS, GENEA_REST, MARY_WAV, MARY_WORDS, edited_default_bundle, failure,
+    genea_folder, genea_motion, path_str, recell, standard_clips, stderr, tsv_of, write,
 };
 use recell::array::Matrix;
 use recell::motion::Motion;
@@ -213,30 +213,18 @@ fn dataset_vocabulary_feeds_features() {
     );
 }
 
-/// A copy of the default bundle whose `audio` normalises the level.
-fn bundle_with_level(dir: &Path) -> std::path::PathBuf {
-    let copy = dir.join("bundle");
-    std::fs::create_dir(&copy).unwrap();
-    for entry in std::fs::read_dir("models/default").unwrap() {
-        let path = entry.unwrap().path();
-        std::fs::copy(&path, copy.join(path.file_name().unwrap())).unwrap();
-    }
-    let description = copy.join("bundle.json");
-    let mut bundle: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&description).unwrap()).unwrap();
-    bundle["audio"]["level"] = serde_json::to_value(recell::audio::LevelConfig::default()).unwrap();
-    std::fs::write(&description, bundle.to_string()).unwrap();
-    copy
-}
-
 #[test]
 fn features_follow_a_bundles_audio_settings() {
     let dir = tempfile::tempdir().unwrap();
-    let bundle = bundle_with_level(dir.path());
+    // The default bundle, made to normalise the level.
+    let levelled = edited_default_bundle(|b, _| {
+        b["audio"]["level"] = serde_json::to_value(recell::audio::LevelConfig::default()).unwrap()
+    });
+    let bundle = levelled.path();
     let (of_bundle, of_dataset) = (dir.path().join("a.npy"), dir.path().join("b.npy"));
     let vocab = bundle.join("vocab.json");
     for args in [
-        ["--bundle", path_str(&bundle), "-o", path_str(&of_bundle)],
+        ["--bundle", path_str(bundle), "-o", path_str(&of_bundle)],
         ["--vocab", path_str(&vocab), "-o", path_str(&of_dataset)],
     ] {
         let output = recell(&[&["features", MARY_WAV, "--words", MARY_WORDS][..], &args].concat());

@@ -10,9 +10,9 @@
 //! (which is forgotten at `release_db_per_second`), so that pauses, noise and
 //! a quieter partner heard between the speaker's turns are not speech. The
 //! speech level is the mean level of the speech frames, weighted down with
-//! age over `time_constant_seconds` of speech; the
-//! gain, within ±`max_gain_db`, brings it to `target_db`, and is 0 dB until
-//! the first speech. Loudness that changes from phrase to phrase, which the
+//! age over `time_constant_seconds` of speech; the gain, within
+//! ±`max_gain_db`, brings it to `target_db`, and is 0 dB until the first
+//! speech. Loudness that changes from phrase to phrase, which the
 //! corpus's gestures follow, passes; only the level of the voice as a whole
 //! is normalised.
 //!
@@ -103,7 +103,7 @@ impl LevelConfig {
 /// One stream's gain state, fed the MFCC frames in order.
 pub struct LevelNormaliser {
     config: LevelConfig,
-    /// c0 units per dB of mean log-mel power: √n_mels.
+    /// c0 units per dB of gain: √n_mels.
     c0_per_db: f64,
     /// Linear powers of the last frames, oldest overwritten first; zeros
     /// stand for frames before the start and are not counted.

@@ -1,7 +1,7 @@
 //! Audio: WAV decoding, resampling to the feature rate, MFCC and the input's
-//! level normalisation, all incremental. [`SpeechAudio`] is the one path from samples at any rate to
-//! MFCC frames; offline feature extraction pushes a whole file through it, so
-//! a live stream and a file give the same frames.
+//! level normalisation, all incremental. [`SpeechAudio`] is the one path from
+//! samples at any rate to MFCC frames; offline feature extraction pushes a
+//! whole file through it, so a live stream and a file give the same frames.
 
 pub mod level;
 pub mod mfcc;

@@ -107,9 +107,9 @@ pub enum Command {
         /// Print only warnings and the summary, not a line per clip.
         #[arg(short, long)]
         quiet: bool,
-        /// Normalise the speech level before the MFCC's c0 (a slow causal
-        /// gain; src/audio/level.rs). A model trained on it carries the
-        /// setting in its bundle, so sessions do the same.
+        /// Normalise the speech level: a slow causal gain on the MFCC's c0
+        /// (src/audio/level.rs). A model trained on it carries the setting
+        /// in its bundle, so its sessions do the same.
         #[arg(long)]
         normalise_level: bool,
     },

@@ -1,6 +1,7 @@
 //! Test side of the command-line tests: running the `recell` binary and
-//! reading its failures, the shipped recordings, and GENEA-layout folders
-//! built from them with motion on the GENEA 2022 skeleton.
+//! reading its failures, the shipped recordings, GENEA-layout folders built
+//! from them with motion on the GENEA 2022 skeleton, and edited copies of the
+//! default bundle.
 
 // Each test crate that includes this module uses a part of it.
 #![allow(dead_code)]
@@ -122,4 +123,25 @@ pub fn write(dir: &Path, name: &str, contents: &[u8]) -> PathBuf {
     let path = dir.join(name);
     std::fs::write(&path, contents).unwrap();
     path
+}
+
+/// A copy of models/default (graphs and descriptions, not the PyTorch
+/// weights or pictures) with `edit` applied to its bundle.json.
+pub fn edited_default_bundle(
+    edit: impl FnOnce(&mut serde_json::Value, &Path),
+) -> tempfile::TempDir {
+    let dir = tempfile::tempdir().unwrap();
+    for entry in std::fs::read_dir("models/default").unwrap() {
+        let entry = entry.unwrap();
+        let name = entry.file_name();
+        if name != "weights.pt" && !name.to_string_lossy().ends_with(".png") {
+            std::fs::copy(entry.path(), dir.path().join(name)).unwrap();
+        }
+    }
+    let path = dir.path().join("bundle.json");
+    let mut bundle: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    edit(&mut bundle, dir.path());
+    std::fs::write(&path, serde_json::to_string(&bundle).unwrap()).unwrap();
+    dir
 }
