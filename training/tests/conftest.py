@@ -28,6 +28,7 @@ def make_tiny_corpus(out: Path, skeleton: Path, jobs: int) -> Path:
         "--jobs": jobs,
         "--seed": 7,
         "--real-share": 0.34,  # the first training clip: a real voice speaks, with no transcript
+        "--reverb-share": 0.5,
         "--skeleton": skeleton,
     }
     synth_main([str(part) for pair in arguments.items() for part in pair] + ["--clip-seconds", "12", "16"])

@@ -19,6 +19,7 @@ from recell_train import recell
 from recell_train.diagnose import current_animate, study_generator
 from recell_train.evaluate import WRISTS, coupling, speeds
 from recell_train.synth.__main__ import DEFAULT_REAL_SPEECH
+from recell_train.synth.__main__ import main as synth_main
 from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, level_db, make_clip
 from recell_train.synth.motion import FPS, HAND_SHAPES, Skeleton, gesture_pose, hand_shape
 from recell_train.synth.prosody import SpokenWord, analyse
@@ -72,6 +73,22 @@ def test_generation_is_deterministic(tiny_corpus, tmp_path, tiny_corpus_maker):
     again = tiny_corpus_maker(tmp_path / "again", jobs=1)
     for path in sorted((tiny_corpus / "trn").rglob("*.*")):
         assert path.read_bytes() == (again / path.relative_to(tiny_corpus)).read_bytes(), path
+
+
+@pytest.mark.parametrize(
+    "flags, complaint",
+    [
+        (["--reverb-share", "1.5"], "--reverb-share must be between 0 and 1, not 1.5"),
+        (["--speaker-dbfs", "-12", "-30"], "--speaker-dbfs needs MIN <= MAX, not -12.0 -30.0"),
+        (["--speaker-dbfs", "-30", "-2"], "--speaker-dbfs MAX -2.0 would clip"),
+        (["--noise-snr", "30", "10"], "--noise-snr needs MIN <= MAX"),
+    ],
+)
+def test_bad_corpus_settings_are_named(tmp_path, flags, complaint):
+    with pytest.raises(SystemExit) as stopped:
+        synth_main(["--out", str(tmp_path / "corpus"), *flags])
+    assert complaint in str(stopped.value)
+    assert not (tmp_path / "corpus").exists(), "nothing is written"
 
 
 VALIDATION_RECORDINGS = ["acoustic_corpus.wav", "cold_corpus.wav", "cold_corpus3.wav"]  # MFA's, with TextGrids
@@ -181,6 +198,23 @@ def test_ground_truth_couples_motion_to_speech(skeleton_path, real_speech):
         gains[kind].append(coupling(level_db(clip.audio, SAMPLE_RATE, len(positions)), positions, wrists)["gain"])
     assert np.mean(gains["tts"] + gains["real"]) >= 0.35, gains
     assert min(np.mean(gains["tts"]), np.mean(gains["real"])) >= 0.3, gains
+
+
+def test_relative_level_makes_the_motion_independent_of_the_clips_level(skeleton_path):
+    """With `relative_level` a clip spoken 25 dB quieter (a far microphone) moves as the loud one
+    does; without it the quiet clip's gestures shrink."""
+    skeleton, synth = Skeleton.load(skeleton_path), Synthesizer()
+
+    def channels(dbfs: float, relative: bool) -> np.ndarray:
+        plan = ClipPlan(clip_seconds=(20.0, 20.0), speaker_dbfs=(dbfs, dbfs), relative_level=relative)
+        return make_clip(np.random.default_rng(5), synth, skeleton, plan).channels
+
+    def degrees_apart(a: np.ndarray, b: np.ndarray) -> float:
+        return float(np.abs(a - b).mean())
+
+    relative = degrees_apart(channels(-16.0, True), channels(-41.0, True))
+    absolute = degrees_apart(channels(-16.0, False), channels(-41.0, False))
+    assert relative < 0.001 and absolute > 0.2, (relative, absolute)
 
 
 def syllables(level: np.ndarray, start: float, count: int, db: float) -> list[int]:

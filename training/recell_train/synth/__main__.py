@@ -50,13 +50,39 @@ def main(argv: list[str] | None = None) -> None:
         default=0.0,
         help="share of training clips spoken by a real recording (default 0: TTS voices only, like the default model)",
     )
+    parser.add_argument(
+        "--speaker-dbfs",
+        type=float,
+        nargs=2,
+        default=(-22.0, -16.0),
+        metavar=("MIN", "MAX"),
+        help="range of each clip's overall level: the speaker's RMS over their speech, in dBFS",
+    )
+    parser.add_argument(
+        "--relative-level",
+        action="store_true",
+        help="gestures follow the speaker's level relative to their own median voiced level, not the absolute "
+        "level (for models that hear the input through a level normaliser: train with normalise_level=true)",
+    )
+    parser.add_argument(
+        "--noise-snr", type=float, nargs=2, default=(15.0, 40.0), metavar=("MIN", "MAX"), help="background noise, dB"
+    )
+    parser.add_argument(
+        "--reverb-share", type=float, default=0.0, help="share of clips heard in a reverberant room (default 0)"
+    )
     args = parser.parse_args(argv)
     if not args.skeleton.is_file():
         sys.exit(f"error: no skeleton at {args.skeleton} (give --skeleton)")
     if args.hours <= 0 or not 0 <= args.val_fraction < 1 or not 0 < args.clip_seconds[0] <= args.clip_seconds[1]:
         sys.exit("error: need --hours > 0, 0 <= --val-fraction < 1 and 0 < MIN <= MAX for --clip-seconds")
-    if not 0 <= args.real_share <= 1:
-        sys.exit(f"error: --real-share must be between 0 and 1, not {args.real_share}")
+    for flag, share in [("--real-share", args.real_share), ("--reverb-share", args.reverb_share)]:
+        if not 0 <= share <= 1:
+            sys.exit(f"error: {flag} must be between 0 and 1, not {share}")
+    for flag, (low, high) in [("--speaker-dbfs", args.speaker_dbfs), ("--noise-snr", args.noise_snr)]:
+        if low > high:
+            sys.exit(f"error: {flag} needs MIN <= MAX, not {low} {high}")
+    if args.speaker_dbfs[1] > -3:
+        sys.exit(f"error: --speaker-dbfs MAX {args.speaker_dbfs[1]} would clip: at most -3 dBFS")
     real_recordings = []
     if args.real_share > 0:
         try:
@@ -75,7 +101,15 @@ def main(argv: list[str] | None = None) -> None:
             (args.out / split / kind).mkdir(parents=True, exist_ok=True)
     recell.binary()  # fail before any work if the binary is missing
 
-    plan = ClipPlan(clip_seconds=tuple(args.clip_seconds), real_share=args.real_share, real_speech=args.real_speech)
+    plan = ClipPlan(
+        clip_seconds=tuple(args.clip_seconds),
+        speaker_dbfs=tuple(args.speaker_dbfs),
+        relative_level=args.relative_level,
+        noise_snr_db=tuple(args.noise_snr),
+        reverb_share=args.reverb_share,
+        real_share=args.real_share,
+        real_speech=args.real_speech,
+    )
     started = time.time()
     context = multiprocessing.get_context("spawn")
     with context.Pool(args.jobs, init_worker, (str(args.skeleton), plan)) as pool:
@@ -84,6 +118,10 @@ def main(argv: list[str] | None = None) -> None:
         "seed": args.seed,
         "real_share": args.real_share,
         "real_recordings": real_recordings,
+        "speaker_dbfs": list(args.speaker_dbfs),
+        "relative_level": args.relative_level,
+        "noise_snr_db": list(args.noise_snr),
+        "reverb_share": args.reverb_share,
         "clips": len(records),
         "hours": round(sum(r["seconds"] for r in records) / 3600, 3),
         "speaker_speech_hours": round(sum(r["speaker_speech_seconds"] for r in records) / 3600, 3),

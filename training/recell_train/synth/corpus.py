@@ -4,10 +4,16 @@ speaker's transcript and the motion that goes with it.
 A clip is the target speaker talking in turns of one to three sentences,
 with pauses and silences of varied length; in some clips a partner (another
 voice, quieter, never in the transcript) takes turns too, and the target
-speaker listens. Augmentation: level changes per sentence, background noise,
-band-limiting to 8 kHz. In a share of the training clips the speaker is a
-real recording instead of a TTS voice (`real`); those clips have no
-transcript.
+speaker listens. Augmentation: level changes per sentence, the clip's overall
+level, background noise, a room's reverberation, band-limiting to 8 kHz. In a
+share of the training clips the speaker is a real recording instead of a TTS
+voice (`real`); those clips have no transcript.
+
+The motion generator hears the speaker's own dry track. With
+`relative_level` it hears it referenced to the speaker's median voiced level,
+so that a gesture follows how loud a phrase is for this speaker, not how near
+the microphone was; a model that hears the input through a level normaliser
+can learn that, and nothing else of the clip's level.
 """
 
 from __future__ import annotations
@@ -18,10 +24,10 @@ from math import gcd
 from pathlib import Path
 
 import numpy as np
-from scipy.signal import butter, resample_poly, sosfiltfilt
+from scipy.signal import butter, fftconvolve, resample_poly, sosfiltfilt
 
 from .motion import FPS, Skeleton, animate
-from .prosody import SpokenWord
+from .prosody import SpokenWord, relative_to_speaker
 from .real import RealSpeech
 from .sentences import SentenceMaker
 from .tts import ESPEAK_VOICES, FESTIVAL_VOICES, FLITE_VOICES, Synthesizer, Utterance, Voice
@@ -35,7 +41,11 @@ class ClipPlan:
 
     clip_seconds: tuple[float, float] = (40.0, 80.0)
     partner_share: float = 0.5  # share of clips with a conversation partner
+    speaker_dbfs: tuple[float, float] = (-22.0, -16.0)  # range of the speaker's RMS level over their speech
+    relative_level: bool = False  # the motion follows the level relative to the speaker's own (see above)
     noise_share: float = 0.6
+    noise_snr_db: tuple[float, float] = (15.0, 40.0)
+    reverb_share: float = 0.0  # share of clips heard in a reverberant room
     band_limit_share: float = 0.3
     real_share: float = 0.0  # share of training clips whose speaker is a real recording from real_speech
     real_speech: Path | None = None  # a folder of WAV files (those with a TextGrid beside them are left out)
@@ -90,6 +100,20 @@ def noise(rng: np.random.Generator, length: int) -> np.ndarray:
         spectrum[0] = 0.0
         shaped = np.fft.irfft(spectrum, length)
     return shaped / rms(shaped)
+
+
+def room_response(rng: np.random.Generator) -> tuple[np.ndarray, dict]:
+    """A room's impulse response: the direct sound, then a diffuse tail of exponentially decaying
+    noise (reverberation time 0.2-0.8 s) whose energy is 6 dB under to 6 dB over the direct
+    sound's, as from a near talker to one across a meeting room."""
+    rt60 = rng.uniform(0.2, 0.8)
+    direct_to_reverberant_db = rng.uniform(-6.0, 6.0)
+    times = np.arange(int(rt60 * SAMPLE_RATE)) / SAMPLE_RATE
+    tail = rng.standard_normal(len(times)) * 10 ** (-3.0 * times / rt60)
+    tail[: int(0.003 * SAMPLE_RATE)] = 0.0  # the first reflections arrive a few milliseconds late
+    tail *= 10 ** (-direct_to_reverberant_db / 20) / np.sqrt(np.sum(tail**2))
+    tail[0] = 1.0
+    return tail, {"reverb_rt60_s": round(rt60, 2), "direct_to_reverberant_db": round(direct_to_reverberant_db, 1)}
 
 
 def frame_rms(samples: np.ndarray, rate: int, frames: int) -> np.ndarray:
@@ -161,15 +185,21 @@ def converse(
         end = min(length, at + len(samples))
         track[at:end] += samples[: end - at]
 
-    level = 10 ** (rng.uniform(-22.0, -16.0) / 20) / rms(own[own != 0] if np.any(own) else own)
+    speaker_dbfs = rng.uniform(*plan.speaker_dbfs)
+    level = 10 ** (speaker_dbfs / 20) / rms(own[own != 0] if np.any(own) else own)
     own, other = own * level, other * level
     mix = own + other
     info = {
         "speaker": speaker.label() if speaker else "real recordings",
         "partner": partner.label() if partner else None,
+        "speaker_dbfs": round(speaker_dbfs, 1),
     }
+    if plan.reverb_share > 0 and rng.random() < plan.reverb_share:
+        response, room = room_response(rng)
+        mix = fftconvolve(mix, response)[:length]
+        info.update(room)
     if rng.random() < plan.noise_share:
-        snr = rng.uniform(15.0, 40.0)
+        snr = rng.uniform(*plan.noise_snr_db)
         mix += noise(rng, length) * rms(own[own != 0]) * 10 ** (-snr / 20)
         info["noise_snr_db"] = round(snr, 1)
     if rng.random() < plan.band_limit_share:
@@ -184,4 +214,6 @@ def converse(
     info["speaker_speech_seconds"] = round(sum(w.end - w.start for w in speaker_words), 2)
     info["partner_speech_seconds"] = round(sum(w.end - w.start for w in partner_words), 2)
     own_level = level_db(own, SAMPLE_RATE, frames)
+    if plan.relative_level:
+        own_level = relative_to_speaker(own_level, speaker_words)
     return Conversation(mix.astype(np.float32), own_level, speaker_words, partner_words, info)

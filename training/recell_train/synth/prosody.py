@@ -22,6 +22,11 @@ QUIET_DB, LOUD_DB = -34.0, -20.0  # a phrase's mean voiced level mapped to empha
 VOICED_DB = -45.0  # frames above this level count as voiced
 PEAK_PROMINENCE_DB = 3.0  # a syllable nucleus stands this far above the dips beside it
 PEAK_SPACING = 0.28  # seconds: no two strokes closer than this
+# Where a speaker's median voiced level is put when the generator hears levels relative to the
+# speaker's own: the median of clips spoken at the default -22 to -16 dBFS, so that the thresholds
+# above keep their meaning.
+SPEAKER_MEDIAN_DB = -23.0
+VOICED_SPAN_DB = 25.0  # frames of the words within this of their loud frames (95th percentile) are voiced
 
 
 @dataclass(frozen=True)
@@ -68,6 +73,19 @@ def speech_threshold(level_db: np.ndarray, above_floor_db: float, below_peak_db:
     """The level above which a recording counts as speech: `above_floor_db` over its noise floor (its
     10th percentile level) and no further than `below_peak_db` under its loud frames (95th percentile)."""
     return float(max(np.percentile(level_db, 10) + above_floor_db, np.percentile(level_db, 95) - below_peak_db))
+
+
+def relative_to_speaker(level_db: np.ndarray, words: list[SpokenWord]) -> np.ndarray:
+    """`level_db` shifted so that the median level of the speaker's voiced frames is SPEAKER_MEDIAN_DB:
+    what is loud or quiet for this speaker, wherever the microphone was."""
+    inside = np.zeros(len(level_db), dtype=bool)
+    for word in words:
+        inside[int(word.start * FPS) : int(word.end * FPS) + 1] = True
+    spoken = level_db[inside[: len(level_db)]]
+    if not len(spoken):
+        return level_db
+    voiced = spoken[spoken > np.percentile(spoken, 95) - VOICED_SPAN_DB]
+    return level_db - np.median(voiced) + SPEAKER_MEDIAN_DB
 
 
 def level_to_unit(db: np.ndarray | float) -> np.ndarray | float:
