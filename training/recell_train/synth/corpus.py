@@ -194,6 +194,7 @@ def converse(
         "partner": partner.label() if partner else None,
         "speaker_dbfs": round(speaker_dbfs, 1),
     }
+    # Drawn only when rooms are asked for, so that a corpus without them is the one made before.
     if plan.reverb_share > 0 and rng.random() < plan.reverb_share:
         response, room = room_response(rng)
         mix = fftconvolve(mix, response)[:length]

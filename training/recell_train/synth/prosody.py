@@ -11,6 +11,7 @@ a model can learn the choices instead of averaging over coin flips.
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -78,10 +79,7 @@ def speech_threshold(level_db: np.ndarray, above_floor_db: float, below_peak_db:
 def relative_to_speaker(level_db: np.ndarray, words: list[SpokenWord]) -> np.ndarray:
     """`level_db` shifted so that the median level of the speaker's voiced frames is SPEAKER_MEDIAN_DB:
     what is loud or quiet for this speaker, wherever the microphone was."""
-    inside = np.zeros(len(level_db), dtype=bool)
-    for word in words:
-        inside[int(word.start * FPS) : int(word.end * FPS) + 1] = True
-    spoken = level_db[inside[: len(level_db)]]
+    spoken = level_db[speaking_mask(words, len(level_db)) > 0]
     if not len(spoken):
         return level_db
     voiced = spoken[spoken > np.percentile(spoken, 95) - VOICED_SPAN_DB]
@@ -114,8 +112,9 @@ def analyse(words: list[SpokenWord], level_db: np.ndarray) -> list[Phrase]:
     return phrases
 
 
-def speaking_mask(phrases: list[Phrase], frames: int) -> np.ndarray:
+def speaking_mask(spans: Sequence[Phrase | SpokenWord], frames: int) -> np.ndarray:
+    """1.0 in the frames of the phrases (or words), else 0.0."""
     speaking = np.zeros(frames)
-    for phrase in phrases:
-        speaking[int(phrase.start * FPS) : int(phrase.end * FPS) + 1] = 1.0
+    for span in spans:
+        speaking[int(span.start * FPS) : int(span.end * FPS) + 1] = 1.0
     return speaking
