@@ -18,6 +18,7 @@ import torch
 from recell_train import data as data_module
 from recell_train import recell
 from recell_train.data import DataError
+from recell_train.diagnose import ARM_JOINTS, BANDS_HZ, study_bands
 from recell_train.evaluate import evaluate_speech
 from recell_train.evaluate import main as evaluate_main
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
@@ -42,6 +43,17 @@ def bundle(run, tmp_path_factory) -> Path:
     out = tmp_path_factory.mktemp("bundle") / "tiny"
     features = add_transcript_flag(np.load(next((run / "arrays" / "val").glob("*.speech.npy"))))
     return export(run, out, parity_features=features)
+
+
+def test_bands_scores_the_model_and_the_linear_baseline_in_every_band(run, bundle):
+    result = study_bands(bundle, run / "arrays", limit=2, fit_clips=4)
+    rows = result["bands"]
+    assert [tuple(row["band_hz"]) for row in rows] == list(BANDS_HZ)
+    assert result["channels"] == 3 * len(ARM_JOINTS)  # a rotation vector per joint
+    assert sum(row["truth_share"] for row in rows) == pytest.approx(1.0, abs=1e-3)
+    for row in rows:
+        assert row["model_power_ratio"] >= 0 and np.isfinite(row["model_power_ratio"])
+        assert row["model_explained"] <= 1 and row["linear_explained"] <= 1
 
 
 def test_training_logs_every_epoch_and_plots(run):
