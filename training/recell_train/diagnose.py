@@ -224,7 +224,8 @@ def study_bands(bundle: Path, genea: Path, limit: int, fit_clips: int) -> dict:
         return np.diff(poses[:, arms], axis=0) * FPS
 
     def in_bands(poses: np.ndarray) -> list[np.ndarray]:
-        return [band_pass(velocity(poses), band) for band in BANDS_HZ]
+        moving = velocity(poses)
+        return [band_pass(moving, band) for band in BANDS_HZ]
 
     def audio_only(clip: data_module.ClipArrays) -> np.ndarray:
         speech = clip.speech.copy()
