@@ -124,6 +124,16 @@ def level_line(audio: dict) -> str:
     )
 
 
+def loss_terms(config: dict) -> str:
+    """What ReCell's loss adds to the latents' MSE: the frame differences, and the arm loss where the run
+    had one (`train.TrainConfig.arm_loss_weight`)."""
+    terms = f"{config['difference_loss_weight']} × MSE of frame differences"
+    weight = config.get("arm_loss_weight", 0.0)
+    if weight:
+        terms += f", on the latents and, {weight} times, on the arm chain's channels of the decoded poses"
+    return terms
+
+
 def schedule(config: dict) -> str:
     zeroing = f"zeroing schedule (the fed-back latent zeroed with p = {config['feedback_probability']})"
     if config["recell_epochs"] <= config["zeroing_epochs"]:
@@ -212,7 +222,7 @@ sub-sequences had the text and the flag zeroed, so the model also gestures from 
 - Auto-encoder: {config["ae_epochs"]} epochs, batch {config["ae_batch"]}; ReCell: {config["recell_epochs"]}
   epochs of {config["sequences_per_epoch"] or "all"} sub-sequences of {config["sequence"]} frames (stride
   {config["stride"]}), batch {config["recell_batch"]}; {schedule(config)}; loss MSE +
-  {config["difference_loss_weight"]} × MSE of frame differences; Adam, learning rate {config["learning_rate"]};
+  {loss_terms(config)}; Adam, learning rate {config["learning_rate"]};
   seed {config["seed"]}.
 - Took {minutes:.0f} min on {provenance["machine"]} (torch {provenance["torch"]}, CPU only).
 - {selection_line(provenance)}

@@ -31,6 +31,10 @@ from recell_train.models import FUTURE, PAST, ReCell, WindowedAutoEncoder
 from recell_train.recell import RecellError
 
 WEIGHTS_FORMAT = "recell.weights.v1"
+# The joints whose rotations move the wrists, on both sides: what `arm_loss_weight` weighs.
+ARM_CHAIN = tuple(
+    f"b_{side}_{joint}" for side in "lr" for joint in ("shoulder", "arm", "arm_twist", "forearm", "wrist")
+)
 
 
 @dataclass
@@ -56,6 +60,12 @@ class TrainConfig:
     feedback_probability: float = 0.5
     no_transcript_share: float = 0.3  # sub-sequences trained with the text columns and the flag zeroed
     difference_loss_weight: float = 0.6
+    # Weight of the same squared loss (values plus difference_loss_weight x frame differences) on the
+    # decoded poses' arm channels (ARM_CHAIN), beside the one on the latents. The latents' loss weighs
+    # every kept channel alike in the codec's [0, 1] space, where the synthetic corpus's 90 finger
+    # channels hold 91 % of the variance and the 8 arm channels 4 %: the arms, which carry the gesture,
+    # are then a small part of what ReCell learns (training/README.md). 0: the paper's loss alone.
+    arm_loss_weight: float = 0.0
     feedback_noise: float = 0.0  # std of Gaussian noise on the fed-back latent while training
     # Per sub-sequence, a constant offset on MFCC 1.. (not the level, c0), Gaussian with this std in
     # units of each coefficient's spread: a microphone's or room's colouring of the voice adds a
@@ -126,6 +136,8 @@ class Run:
         self.mfcc_mean, self.mfcc_std = data_module.mfcc_statistics([c.speech for c in trn], corpus.mfcc_columns)
         self.feature_width = corpus.mfcc_columns + corpus.text_columns + 1
         self.ae = WindowedAutoEncoder(self.codec.width, config.latent)
+        channels = corpus.manifest["pose_channels"]
+        self.arm_columns = [i for i, k in enumerate(self.codec.kept) if channels[k].split(".")[0] in ARM_CHAIN]
         self.recell = ReCell(
             self.feature_width,
             self.mfcc_mean.astype(np.float32),
@@ -326,6 +338,16 @@ class Run:
         return torch.stack(predictions, dim=1)
 
     def loss(self, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """On (batch, frames, latent) latents, and with `arm_loss_weight` on the arms of the poses they decode to."""
+        value = self.squared_with_differences(predicted, target)
+        if self.config.arm_loss_weight:
+            arms = self.arm_columns
+            decoded_arms = [self.ae.decode(z)[:, :, 1, arms] for z in (predicted, target)]
+            value = value + self.config.arm_loss_weight * self.squared_with_differences(*decoded_arms)
+        return value
+
+    def squared_with_differences(self, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        """MSE of (batch, frames, width) values plus `difference_loss_weight` x the MSE of their frame differences."""
         value = nn.functional.mse_loss(predicted, target)
         difference = nn.functional.mse_loss(predicted.diff(dim=1), target.diff(dim=1))
         return value + self.config.difference_loss_weight * difference
@@ -335,6 +357,7 @@ class Run:
         val_features, val_latents, _, val_starts = self.sequences("val")
         if len(starts) == 0:
             raise DataError(f"no training clip is longer than {self.config.sequence + 2} frames")
+        self.ae.requires_grad_(False)  # ReCell learns under the trained auto-encoder, which `loss` may decode through
         while self.stage == "recell" and self.epoch < self.config.recell_epochs:
             self.recell.train()
             order = self.rng.permutation(len(starts))

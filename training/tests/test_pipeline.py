@@ -24,7 +24,7 @@ from recell_train.evaluate import main as evaluate_main
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
 from recell_train.infer import main as infer_main
 from recell_train.reference import Trained, generate
-from recell_train.train import Run, TrainConfig, add_transcript_flag, model_input
+from recell_train.train import ARM_CHAIN, Run, TrainConfig, add_transcript_flag, model_input
 from recell_train.train import main as train_main
 
 TINY = ["ae_epochs=1", "recell_epochs=2", "zeroing_epochs=1", "recell_batch=32", "sequences_per_epoch=256"]
@@ -99,6 +99,38 @@ def test_a_run_can_start_from_another_runs_auto_encoder(run, tmp_path):
         for name, value in first.ae.state_dict().items():
             assert np.array_equal(value.numpy(), later.ae.state_dict()[name].numpy()), name
         assert later.weights["provenance"]["selected_ae_epoch"] == first.weights["provenance"]["selected_ae_epoch"]
+
+
+def test_the_arm_loss_adds_the_squared_loss_of_the_decoded_arm_channels(run, tmp_path):
+    """`arm_loss_weight` adds, to the latents' loss, its weight times the same loss on the arm chain's
+    channels of the poses both latents decode to, and nothing when the prediction is right."""
+    corpus = data_module.load(run / "arrays")
+    channels = corpus.manifest["pose_channels"]
+    plain = Run(tmp_path / "plain", corpus, TrainConfig())
+    weighted = Run(tmp_path / "weighted", corpus, TrainConfig(arm_loss_weight=5.0))
+    weighted.ae.load_state_dict(Trained.load(run / "weights.pt").ae.state_dict())
+    arm_joints = {channels[k].split(".")[0] for k in weighted.codec.kept[weighted.arm_columns]}
+    others = {channels[k].split(".")[0] for k in np.delete(weighted.codec.kept, weighted.arm_columns)}
+    assert arm_joints and arm_joints <= set(ARM_CHAIN) and not others & set(ARM_CHAIN)
+    _, latents, _, _ = weighted.sequences("trn")
+    target = torch.stack([z[:10] for z in latents[:4]])
+    predicted = target + 0.05 * torch.randn_like(target)
+    decoded = [weighted.ae.decode(z)[:, :, 1, weighted.arm_columns] for z in (predicted, target)]
+    added = weighted.loss(predicted, target) - plain.loss(predicted, target)
+    assert float(added) > 0
+    assert torch.isclose(added, 5.0 * weighted.squared_with_differences(*decoded))
+    assert float(weighted.loss(target, target)) == 0.0
+
+
+def test_recell_trained_with_the_arm_loss_leaves_the_auto_encoder_as_it_was(run, tmp_path):
+    out = tmp_path / "arms"
+    arms = ["arm_loss_weight=5"]
+    train_main(["--data", str(run / "arrays"), "--out", str(out), "--ae-from", str(run), "--set", *TINY, *arms])
+    first, later = Trained.load(run / "weights.pt"), Trained.load(out / "weights.pt")
+    for name, value in first.ae.state_dict().items():
+        assert np.array_equal(value.numpy(), later.ae.state_dict()[name].numpy()), name
+    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
+    assert all(np.isfinite(r["train_loss"]) for r in records)
 
 
 def test_an_auto_encoder_from_other_data_is_refused(run, tiny_corpus, tmp_path):
