@@ -473,7 +473,13 @@ def cpu_name() -> str:
     return platform.machine()
 
 
-def plot_losses(out: Path) -> None:
+def recell_loss_title(config: TrainConfig) -> str:
+    """The ReCell loss panel's title: the terms this run's loss had."""
+    arms = f" + {config.arm_loss_weight:g} x the same on the arms" if config.arm_loss_weight else ""
+    return f"ReCell (MSE + {config.difference_loss_weight:g} diff MSE{arms}), {config.sequence} frames"
+
+
+def plot_losses(out: Path, config: TrainConfig) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -482,7 +488,7 @@ def plot_losses(out: Path) -> None:
     records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
     fig, axes = plt.subplots(1, 3, figsize=(13, 3.2))
     for ax, stage, title in zip(
-        axes, ["ae", "recell"], ["auto-encoder (MSE)", "ReCell (MSE + 0.6 diff MSE), 10 frames"], strict=False
+        axes, ["ae", "recell"], ["auto-encoder (MSE)", recell_loss_title(config)], strict=False
     ):
         rows = [r for r in records if r["stage"] == stage]
         for key in ("train_loss", "val_loss"):
@@ -561,7 +567,7 @@ def run_training(args) -> Path:
         run.take_auto_encoder(args.ae_from)
     run.train_ae()
     run.train_recell()
-    plot_losses(args.out)
+    plot_losses(args.out, config)
     path = run.save_weights()
     print(f"weights in {path}", flush=True)
     return path

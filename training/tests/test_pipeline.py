@@ -115,11 +115,12 @@ def test_the_arm_loss_adds_the_squared_loss_of_the_decoded_arm_channels(run, tmp
     _, latents, _, _ = weighted.sequences("trn")
     target = torch.stack([z[:10] for z in latents[:4]])
     predicted = target + 0.05 * torch.randn_like(target)
-    decoded = [weighted.ae.decode(z)[:, :, 1, weighted.arm_columns] for z in (predicted, target)]
-    added = weighted.loss(predicted, target) - plain.loss(predicted, target)
-    assert float(added) > 0
-    assert torch.isclose(added, 5.0 * weighted.squared_with_differences(*decoded))
-    assert float(weighted.loss(target, target)) == 0.0
+    with torch.no_grad():
+        decoded = [weighted.ae.decode(z)[:, :, 1, weighted.arm_columns] for z in (predicted, target)]
+        added = weighted.loss(predicted, target) - plain.loss(predicted, target)
+        assert float(added) > 0
+        assert torch.isclose(added, 5.0 * weighted.squared_with_differences(*decoded))
+        assert float(weighted.loss(target, target)) == 0.0
 
 
 def test_recell_trained_with_the_arm_loss_leaves_the_auto_encoder_as_it_was(run, tmp_path):
