@@ -150,6 +150,8 @@ def selection_line(provenance: dict) -> str:
     autoencoder = f"The auto-encoder is that of epoch {ae_epoch}, the lowest validation loss. " if ae_epoch else ""
     if not selected:
         return autoencoder + "The ReCell weights are those of the last epoch."
+    if selected.get("chosen_after_the_run"):
+        return autoencoder + f"The ReCell weights are those of epoch {selected['epoch']}, chosen after the run."
     return autoencoder + (
         f"The ReCell weights are those of epoch {selected['epoch']}, kept by the free-running check after every "
         f"epoch (held-out clips run freely from a zero start: the lowest latent MSE among epochs whose poses "

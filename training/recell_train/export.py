@@ -1,4 +1,4 @@
-"""python -m recell_train.export RUN_DIR -o models/NAME: the model bundle.
+"""python -m recell_train.export RUN_DIR -o models/NAME [--epoch N]: the model bundle.
 
 Writes three ONNX graphs with a dynamic batch axis (each an exact rewrite of
 the trained PyTorch modules, checked against them with onnxruntime), the
@@ -42,6 +42,7 @@ from recell_train.data import DataError
 from recell_train.models import ReCell
 from recell_train.recell import RecellError
 from recell_train.reference import Trained, overlap_average
+from recell_train.train import epoch_weights_path
 
 BUNDLE_FORMAT_VERSION = 1
 OPSET = 18  # the oldest opset the torch.export-based exporter writes
@@ -304,7 +305,8 @@ def check_parity(trained: Trained, bundle: Path, features: np.ndarray) -> dict[s
     return result
 
 
-def export(run: Path, out: Path, parity_features: np.ndarray | None = None) -> Path:
+def export(run: Path, out: Path, parity_features: np.ndarray | None = None, epoch: int | None = None) -> Path:
+    """The bundle of a finished run: its kept ReCell epoch, or `epoch` (one of RUN/epochs)."""
     weights_path = run / "weights.pt"
     if not weights_path.is_file():
         state = "nothing"
@@ -312,14 +314,18 @@ def export(run: Path, out: Path, parity_features: np.ndarray | None = None) -> P
             checkpoint = torch.load(run / "checkpoint.pt", weights_only=False)
             state = f"a checkpoint at {checkpoint['stage']} epoch {checkpoint['epoch']}"
         raise DataError(f"{run} has no weights.pt (it holds {state}): train the run to the end first")
-    trained = Trained.load(weights_path)
+    out.mkdir(parents=True, exist_ok=True)
+    if epoch is None:
+        shutil.copyfile(weights_path, out / "weights.pt")
+    else:
+        torch.save(with_epoch(torch.load(weights_path, weights_only=False), run, epoch), out / "weights.pt")
+    trained = Trained.load(out / "weights.pt")
     out.mkdir(parents=True, exist_ok=True)
     graphs = export_graphs(trained, out)
     bundle = bundle_json(trained, out.name, graphs)
     (out / "bundle.json").write_text(json.dumps(bundle, indent=1) + "\n")
     vocabulary = {"format": "recell.vocab.v1", "symbols": bundle["text"]["vocabulary"]}
     (out / "vocab.json").write_text(json.dumps(vocabulary, indent=2) + "\n")
-    shutil.copyfile(weights_path, out / "weights.pt")
     if parity_features is not None:
         result = check_parity(trained, out, parity_features)
         print(
@@ -330,15 +336,28 @@ def export(run: Path, out: Path, parity_features: np.ndarray | None = None) -> P
     return out
 
 
+def with_epoch(weights: dict, run: Path, epoch: int) -> dict:
+    """A run's weights with the ReCell weights of `epoch` in place of the kept epoch's."""
+    path = epoch_weights_path(run, epoch)
+    if not path.is_file():
+        saved = sorted(p.stem.removeprefix("recell-") for p in (run / "epochs").glob("recell-*.pt"))
+        raise DataError(f"--epoch {epoch}: {run} saved no such epoch (it saved {', '.join(saved) or 'none'})")
+    provenance = {**weights["provenance"], "selected_epoch": {"epoch": epoch, "chosen_after_the_run": True}}
+    return {**weights, "recell": torch.load(path), "provenance": provenance}
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m recell_train.export", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("run", type=Path, help="a training run folder (python -m recell_train.train)")
     parser.add_argument("-o", "--output", type=Path, required=True, help="bundle folder, e.g. models/NAME")
+    parser.add_argument(
+        "--epoch", type=int, help="bundle this ReCell epoch's weights (RUN/epochs) instead of the one the run kept"
+    )
     args = parser.parse_args(argv)
     try:
-        export(args.run, args.output, parity_features=_first_val_clip_features(args.run))
+        export(args.run, args.output, parity_features=_first_val_clip_features(args.run), epoch=args.epoch)
     except (DataError, RecellError) as error:
         sys.exit(f"error: {error}")
     print(f"bundle in {args.output}", file=sys.stderr)

@@ -4,8 +4,10 @@ auto-encoder, then ReCell on its latents.
 DIR is a GENEA-layout folder (converted with `recell dataset` into
 RUN_DIR/arrays first) or a `recell dataset` output. RUN_DIR receives
 config.json (every setting of the run), log.jsonl (losses per epoch),
-loss.png, checkpoint.pt (the latest epoch: a stopped run resumes from it)
-and, when both models are trained, weights.pt for `recell_train.export`.
+loss.png, checkpoint.pt (the latest epoch: a stopped run resumes from it),
+epochs/recell-NN.pt (every ReCell epoch's weights, which `recell_train.export
+--epoch NN` bundles in place of the kept one) and, when both models are
+trained, weights.pt for `recell_train.export`.
 """
 
 from __future__ import annotations
@@ -377,6 +379,7 @@ class Run:
             val_loss = self.recell_validation(val_features, val_latents, val_starts)
             check = self.free_running_check(val_features, val_latents)
             self.epoch += 1
+            self.save_epoch_weights()
             self.keep_if_best(check)
             self.log(stage="recell", epoch=self.epoch, train_loss=total / batches, val_loss=val_loss, **(check or {}))
             print(f"recell epoch {self.epoch}: train {total / batches:.5f} val {val_loss} {check or ''}", flush=True)
@@ -417,6 +420,13 @@ class Run:
             "free_mse": float(nn.functional.mse_loss(predicted, target)),
             "motion_ratio": float(motion(predicted) / motion(target)),
         }
+
+    def save_epoch_weights(self) -> None:
+        """This epoch's ReCell weights, so that an epoch can be chosen after the run by a measure
+        the run does not compute (real recordings, training/README.md)."""
+        path = epoch_weights_path(self.out, self.epoch)
+        path.parent.mkdir(exist_ok=True)
+        torch.save(self.recell.state_dict(), path)
 
     def keep_if_best(self, check: dict | None) -> None:
         """Keeps the epoch with the lowest free-running MSE among those that move at least
@@ -461,6 +471,10 @@ class Run:
         path = self.out / "weights.pt"
         torch.save(weights, path)
         return path
+
+
+def epoch_weights_path(run: Path, epoch: int) -> Path:
+    return run / "epochs" / f"recell-{epoch:02d}.pt"
 
 
 def cpu_name() -> str:

@@ -79,6 +79,22 @@ def test_training_keeps_the_epoch_the_free_running_check_chose(run):
     assert provenance["selected_ae_epoch"] == 1 + int(np.argmin(ae_losses))
 
 
+def test_any_saved_epoch_can_be_bundled_in_place_of_the_kept_one(run, tmp_path):
+    """Every ReCell epoch's weights are saved; `export --epoch N` bundles N's and says so, with the
+    run's auto-encoder and codec; an epoch the run did not save is refused, naming those it did."""
+    kept = Trained.load(run / "weights.pt")
+    other = 3 - kept.weights["provenance"]["selected_epoch"]["epoch"]  # the tiny run has epochs 1 and 2
+    bundle = export(run, tmp_path / "other", epoch=other)
+    chosen = Trained.load(bundle / "weights.pt")
+    saved = torch.load(run / "epochs" / f"recell-{other:02d}.pt")
+    assert all(torch.equal(value, saved[name]) for name, value in chosen.recell.state_dict().items())
+    assert not all(torch.equal(value, saved[name]) for name, value in kept.recell.state_dict().items())
+    assert all(torch.equal(value, kept.ae.state_dict()[name]) for name, value in chosen.ae.state_dict().items())
+    assert chosen.weights["provenance"]["selected_epoch"] == {"epoch": other, "chosen_after_the_run": True}
+    with pytest.raises(DataError, match="--epoch 7: .* saved no such epoch .*01, 02"):
+        export(run, tmp_path / "missing", epoch=7)
+
+
 def test_training_is_deterministic(tiny_corpus, run, tmp_path):
     train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", *TINY])
     first, second = Trained.load(run / "weights.pt"), Trained.load(tmp_path / "weights.pt")

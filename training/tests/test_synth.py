@@ -20,7 +20,7 @@ from recell_train.diagnose import current_animate, study_generator
 from recell_train.evaluate import WRISTS, coupling, speeds
 from recell_train.synth.__main__ import DEFAULT_REAL_SPEECH
 from recell_train.synth.__main__ import main as synth_main
-from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, level_db, make_clip
+from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, converse, level_db, make_clip
 from recell_train.synth.motion import FPS, HAND_SHAPES, Skeleton, gesture_pose, hand_shape
 from recell_train.synth.prosody import SpokenWord, analyse
 from recell_train.synth.real import RealSpeech, training_recordings, voiced_stretches
@@ -79,6 +79,7 @@ def test_generation_is_deterministic(tiny_corpus, tmp_path, tiny_corpus_maker):
     "flags, complaint",
     [
         (["--reverb-share", "1.5"], "--reverb-share must be between 0 and 1, not 1.5"),
+        (["--partner-share", "-0.5"], "--partner-share must be between 0 and 1, not -0.5"),
         (["--speaker-dbfs", "-12", "-30"], "--speaker-dbfs needs MIN <= MAX, not -12.0 -30.0"),
         (["--speaker-dbfs", "-30", "-2"], "--speaker-dbfs MAX -2.0 would clip"),
         (["--noise-snr", "30", "10"], "--noise-snr needs MIN <= MAX"),
@@ -215,6 +216,17 @@ def test_relative_level_makes_the_motion_independent_of_the_clips_level(skeleton
     relative = degrees_apart(channels(-16.0, True), channels(-41.0, True))
     absolute = degrees_apart(channels(-16.0, False), channels(-41.0, False))
     assert relative < 0.001 and absolute > 0.2, (relative, absolute)
+
+
+def test_the_partner_share_decides_which_clips_have_a_partner():
+    """`partner_share` 0 gives the speaker alone (as a client's own microphone hears them), 1 a partner
+    in every clip; the partner speaks while the speaker listens."""
+    synth = Synthesizer()
+    for share in (0.0, 1.0):
+        plan = ClipPlan(clip_seconds=(12.0, 12.0), partner_share=share)
+        talks = [converse(np.random.default_rng([7, seed]), synth, plan) for seed in range(3)]
+        assert all((talk.info["partner"] is not None) == bool(share) for talk in talks), share
+        assert any(talk.partner_words for talk in talks) == bool(share), share
 
 
 def syllables(level: np.ndarray, start: float, count: int, db: float) -> list[int]:

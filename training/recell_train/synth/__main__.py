@@ -70,12 +70,24 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument(
         "--reverb-share", type=float, default=0.0, help="share of clips heard in a reverberant room (default 0)"
     )
+    parser.add_argument(
+        "--partner-share",
+        type=float,
+        default=0.5,
+        help="share of clips with a conversation partner, heard 14-24 dB under the speaker while the speaker "
+        "listens (default 0.5; 0: the speaker alone, as a client's own microphone hears it)",
+    )
     args = parser.parse_args(argv)
     if not args.skeleton.is_file():
         sys.exit(f"error: no skeleton at {args.skeleton} (give --skeleton)")
     if args.hours <= 0 or not 0 <= args.val_fraction < 1 or not 0 < args.clip_seconds[0] <= args.clip_seconds[1]:
         sys.exit("error: need --hours > 0, 0 <= --val-fraction < 1 and 0 < MIN <= MAX for --clip-seconds")
-    for flag, share in [("--real-share", args.real_share), ("--reverb-share", args.reverb_share)]:
+    shares = [
+        ("--real-share", args.real_share),
+        ("--reverb-share", args.reverb_share),
+        ("--partner-share", args.partner_share),
+    ]
+    for flag, share in shares:
         if not 0 <= share <= 1:
             sys.exit(f"error: {flag} must be between 0 and 1, not {share}")
     for flag, (low, high) in [("--speaker-dbfs", args.speaker_dbfs), ("--noise-snr", args.noise_snr)]:
@@ -107,6 +119,7 @@ def main(argv: list[str] | None = None) -> None:
         relative_level=args.relative_level,
         noise_snr_db=tuple(args.noise_snr),
         reverb_share=args.reverb_share,
+        partner_share=args.partner_share,
         real_share=args.real_share,
         real_speech=args.real_speech,
     )
@@ -122,6 +135,7 @@ def main(argv: list[str] | None = None) -> None:
         "relative_level": args.relative_level,
         "noise_snr_db": list(args.noise_snr),
         "reverb_share": args.reverb_share,
+        "partner_share": args.partner_share,
         "clips": len(records),
         "hours": round(sum(r["seconds"] for r in records) / 3600, 3),
         "speaker_speech_hours": round(sum(r["speaker_speech_seconds"] for r in records) / 3600, 3),
