@@ -320,7 +320,6 @@ def export(run: Path, out: Path, parity_features: np.ndarray | None = None, epoc
     else:
         torch.save(with_epoch(torch.load(weights_path, weights_only=False), run, epoch), out / "weights.pt")
     trained = Trained.load(out / "weights.pt")
-    out.mkdir(parents=True, exist_ok=True)
     graphs = export_graphs(trained, out)
     bundle = bundle_json(trained, out.name, graphs)
     (out / "bundle.json").write_text(json.dumps(bundle, indent=1) + "\n")
