@@ -42,7 +42,7 @@ from recell_train.data import DataError
 from recell_train.models import ReCell
 from recell_train.recell import RecellError
 from recell_train.reference import Trained, overlap_average
-from recell_train.train import epoch_weights_path
+from recell_train.train import epoch_weights_path, saved_epochs
 
 BUNDLE_FORMAT_VERSION = 1
 OPSET = 18  # the oldest opset the torch.export-based exporter writes
@@ -339,8 +339,8 @@ def with_epoch(weights: dict, run: Path, epoch: int) -> dict:
     """A run's weights with the ReCell weights of `epoch` in place of the kept epoch's."""
     path = epoch_weights_path(run, epoch)
     if not path.is_file():
-        saved = sorted(p.stem.removeprefix("recell-") for p in (run / "epochs").glob("recell-*.pt"))
-        raise DataError(f"--epoch {epoch}: {run} saved no such epoch (it saved {', '.join(saved) or 'none'})")
+        saved = ", ".join(f"{saved:02d}" for saved in saved_epochs(run)) or "none"
+        raise DataError(f"--epoch {epoch}: {run} saved no such epoch (it saved {saved})")
     provenance = {**weights["provenance"], "selected_epoch": {"epoch": epoch, "chosen_after_the_run": True}}
     return {**weights, "recell": torch.load(path), "provenance": provenance}
 

@@ -477,6 +477,11 @@ def epoch_weights_path(run: Path, epoch: int) -> Path:
     return run / "epochs" / f"recell-{epoch:02d}.pt"
 
 
+def saved_epochs(run: Path) -> list[int]:
+    """The ReCell epochs whose weights `run` saved (epoch_weights_path)."""
+    return sorted(int(path.stem.removeprefix("recell-")) for path in (run / "epochs").glob("recell-*.pt"))
+
+
 def cpu_name() -> str:
     try:
         for line in Path("/proc/cpuinfo").read_text().splitlines():

@@ -24,7 +24,7 @@ from recell_train.evaluate import main as evaluate_main
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
 from recell_train.infer import main as infer_main
 from recell_train.reference import Trained, generate
-from recell_train.train import ARM_CHAIN, Run, TrainConfig, add_transcript_flag, model_input
+from recell_train.train import ARM_CHAIN, Run, TrainConfig, add_transcript_flag, epoch_weights_path, model_input
 from recell_train.train import main as train_main
 
 TINY = ["ae_epochs=1", "recell_epochs=2", "zeroing_epochs=1", "recell_batch=32", "sequences_per_epoch=256"]
@@ -86,7 +86,7 @@ def test_any_saved_epoch_can_be_bundled_in_place_of_the_kept_one(run, tmp_path):
     other = 3 - kept.weights["provenance"]["selected_epoch"]["epoch"]  # the tiny run has epochs 1 and 2
     bundle = export(run, tmp_path / "other", epoch=other)
     chosen = Trained.load(bundle / "weights.pt")
-    saved = torch.load(run / "epochs" / f"recell-{other:02d}.pt")
+    saved = torch.load(epoch_weights_path(run, other))
     assert all(torch.equal(value, saved[name]) for name, value in chosen.recell.state_dict().items())
     assert not all(torch.equal(value, saved[name]) for name, value in kept.recell.state_dict().items())
     assert all(torch.equal(value, kept.ae.state_dict()[name]) for name, value in chosen.ae.state_dict().items())
