@@ -124,6 +124,17 @@ def level_line(audio: dict) -> str:
     )
 
 
+def reading_line(config: dict) -> str:
+    """What a timbre-blind model reads of the MFCC (`train.TrainConfig.timbre_blind`); nothing otherwise."""
+    if not config.get("timbre_blind"):
+        return ""
+    return (
+        "Timbre-blind: of the MFCC the model reads only c0, the level (the frame encoder zeroes c1-c25 after"
+        " standardising them, in training and in the graph alike), so its motion keys to the loudness and the"
+        " transcript, not to the colour of the voices it was trained on.\n"
+    )
+
+
 def loss_terms(config: dict) -> str:
     """What ReCell's loss adds to the latents' MSE: the frame differences, and the arm loss where the run
     had one (`train.TrainConfig.arm_loss_weight`)."""
@@ -218,7 +229,7 @@ centre over {past + 1 + future} frames ({past} past, {future} future), previous-
 Input per frame: 26 MFCC, {description["input"]["text_columns"][1] - description["input"]["text_columns"][0]}
 one-hot text columns and a transcript flag; {int(config["no_transcript_share"] * 100)} % of the training
 sub-sequences had the text and the flag zeroed, so the model also gestures from audio alone.
-{level_line(description["audio"])}
+{reading_line(config)}{level_line(description["audio"])}
 
 ## Training
 - Auto-encoder: {config["ae_epochs"]} epochs, batch {config["ae_batch"]}; ReCell: {config["recell_epochs"]}

@@ -44,9 +44,22 @@ class WindowedAutoEncoder(nn.Module):
 
 class FrameEncoder(nn.Module):
     """One speech feature frame -> its highway encoding. The MFCC columns are
-    standardised with the training set's statistics first (fixed, not learnt)."""
+    standardised with the training set's statistics first (fixed, not learnt).
 
-    def __init__(self, width: int, mfcc_mean: torch.Tensor, mfcc_std: torch.Tensor, hidden: int = 150) -> None:
+    A timbre-blind encoder reads of the MFCC only c0, the level: the columns
+    of c1 on are zeroed after standardisation, in training and in the
+    exported graph alike, so the model can key its motion only to what a
+    synthetic corpus's loudness-driven gestures share with any real voice
+    (the loudness and the transcript), not to its TTS voices' colour."""
+
+    def __init__(
+        self,
+        width: int,
+        mfcc_mean: torch.Tensor,
+        mfcc_std: torch.Tensor,
+        hidden: int = 150,
+        timbre_blind: bool = False,
+    ) -> None:
         super().__init__()
         shift = torch.zeros(width)
         scale = torch.ones(width)
@@ -54,6 +67,11 @@ class FrameEncoder(nn.Module):
         scale[: len(mfcc_std)] = mfcc_std
         self.register_buffer("shift", shift)
         self.register_buffer("scale", scale)
+        reads = None
+        if timbre_blind:
+            reads = torch.ones(width)
+            reads[1 : len(mfcc_mean)] = 0.0
+        self.register_buffer("reads", reads)  # None: every column read, and nothing in the weights
         blocks = []
         for index in range(3):
             blocks += [
@@ -68,6 +86,8 @@ class FrameEncoder(nn.Module):
         """(..., width) -> (..., hidden), every frame on its own."""
         shape = frames.shape[:-1]
         x = (frames.reshape(-1, frames.shape[-1]) - self.shift) / self.scale
+        if self.reads is not None:
+            x = x * self.reads
         return self.blocks(x).reshape(*shape, -1)
 
 
@@ -81,13 +101,16 @@ class ReCell(nn.Module):
         hidden: int = 150,
         past: int = PAST,
         future: int = FUTURE,
+        timbre_blind: bool = False,
     ) -> None:
         super().__init__()
         if past < 0 or future < 0:
             raise ValueError(f"a window of {past} past and {future} future frames: both must be 0 or more")
         self.latent = latent
         self.past, self.future = past, future
-        self.encoder = FrameEncoder(feature_width, torch.as_tensor(mfcc_mean), torch.as_tensor(mfcc_std), hidden)
+        self.encoder = FrameEncoder(
+            feature_width, torch.as_tensor(mfcc_mean), torch.as_tensor(mfcc_std), hidden, timbre_blind
+        )
         self.gru_forward = nn.GRU(hidden, hidden, batch_first=True)
         self.gru_backward = nn.GRU(hidden, hidden, batch_first=True)
         self.previous_highway = nn.Sequential(nn.Linear(latent, 40), nn.ReLU(), nn.Linear(40, hidden), nn.Dropout(0.5))

@@ -49,9 +49,11 @@ class Trained:
         ae.load_state_dict(weights["ae"])
         mean = np.array(weights["mfcc_mean"], np.float32)
         config = weights["config"]
-        # Weights from before the window was a setting have the paper's.
+        # Weights from before the window and the timbre-blind reading were settings have the paper's.
         window = {"past": config.get("past_frames", PAST), "future": config.get("future_frames", FUTURE)}
-        recell = ReCell(weights["feature_width"], mean, np.array(weights["mfcc_std"], np.float32), latent, **window)
+        blind = config.get("timbre_blind", False)
+        std = np.array(weights["mfcc_std"], np.float32)
+        recell = ReCell(weights["feature_width"], mean, std, latent, **window, timbre_blind=blind)
         recell.load_state_dict(weights["recell"])
         ae.eval()
         recell.eval()

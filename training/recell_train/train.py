@@ -73,6 +73,11 @@ class TrainConfig:
     # units of each coefficient's spread: a microphone's or room's colouring of the voice adds a
     # constant to the cepstrum, so the model learns not to rely on the corpus's voices' timbre.
     channel_augmentation: float = 0.0
+    # The model reads of the MFCC only c0 (the level), with the transcript: `FrameEncoder`'s
+    # timbre-blind form. The corpus times its gestures by the loudness alone, so the timbre can only
+    # teach cues of its TTS voices. Run v23 (training/README.md): as good on the synthetic clips, no
+    # better on real voices; off by default.
+    timbre_blind: bool = False
     # `recell dataset --normalise-level`: a slow causal gain brings every voice to one speech level
     # before c0 (src/audio/level.rs); the bundle carries it to serving. Off: run v10 (training/README.md).
     normalise_level: bool = False
@@ -147,6 +152,7 @@ class Run:
             config.latent,
             past=config.past_frames,
             future=config.future_frames,
+            timbre_blind=config.timbre_blind,
         )
         self.ae_optimizer = torch.optim.Adam(self.ae.parameters(), lr=config.learning_rate)
         self.recell_optimizer = torch.optim.Adam(self.recell.parameters(), lr=config.learning_rate)

@@ -17,6 +17,7 @@ import torch
 
 from recell_train import data as data_module
 from recell_train import recell
+from recell_train.card import reading_line
 from recell_train.data import DataError
 from recell_train.diagnose import ARM_JOINTS, BANDS_HZ, study_bands
 from recell_train.evaluate import evaluate_speech
@@ -397,3 +398,35 @@ def test_a_negative_window_is_refused(run, tmp_path):
         train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "past_frames=many"])
     with pytest.raises(SystemExit, match="not a valid bool for normalise_level"):
         train_main(["--data", str(run / "arrays"), "--out", str(tmp_path), "--set", "normalise_level=yes"])
+
+
+def test_a_timbre_blind_bundle_reads_the_level_and_the_transcript_but_not_the_timbre(run, tmp_path):
+    """With `timbre_blind`, MFCC 1.. reach nothing: the exported frame encoder gives the same
+    encodings whatever they are, while the level (c0) and the text still count; the graphs equal
+    PyTorch as for any bundle."""
+    out = tmp_path / "run"
+    train_main(
+        ["--data", str(run / "arrays"), "--out", str(out), "--ae-from", str(run), "--set", *TINY, "timbre_blind=true"]
+    )
+    features = add_transcript_flag(np.load(next((run / "arrays" / "val").glob("*.speech.npy"))))
+    bundle = export(out, tmp_path / "blind", parity_features=features)
+    trained = Trained.load(bundle / "weights.pt")
+    assert trained.recell.encoder.reads is not None
+    result = parity(trained, bundle, features)
+    assert result["same_inputs"] < PARITY_TOLERANCE and result["free_running"] < FREE_RUNNING_TOLERANCE
+    encoder = onnxruntime.InferenceSession(str(bundle / "frame_encoder.onnx"))
+    frames = features[:40].astype(np.float32)
+    columns = data_module.load(run / "arrays").mfcc_columns
+
+    def encode(x):
+        return encoder.run(None, {encoder.get_inputs()[0].name: x})[0]
+
+    recoloured, louder, worded = frames.copy(), frames.copy(), frames.copy()
+    recoloured[:, 1:columns] += np.random.default_rng(0).standard_normal((40, columns - 1)).astype(np.float32)
+    louder[:, 0] += 3.0
+    worded[:, columns] = 1.0 - worded[:, columns]
+    assert np.array_equal(encode(recoloured), encode(frames))
+    assert not np.allclose(encode(louder), encode(frames))
+    assert not np.allclose(encode(worded), encode(frames))
+    assert "reads only c0" in reading_line(trained.weights["config"])
+    assert reading_line(Trained.load(run / "weights.pt").weights["config"]) == ""
