@@ -24,8 +24,8 @@ import torch
 from scipy.signal import savgol_coeffs
 
 from recell_train.data import DataError, PoseCodec
-from recell_train.models import FUTURE, PAST, ReCell, WindowedAutoEncoder
-from recell_train.train import WEIGHTS_FORMAT
+from recell_train.models import ReCell, WindowedAutoEncoder
+from recell_train.train import WEIGHTS_FORMAT, recell_settings
 
 
 @dataclass
@@ -49,11 +49,8 @@ class Trained:
         ae.load_state_dict(weights["ae"])
         mean = np.array(weights["mfcc_mean"], np.float32)
         config = weights["config"]
-        # Weights from before the window and the timbre-blind reading were settings have the paper's.
-        window = {"past": config.get("past_frames", PAST), "future": config.get("future_frames", FUTURE)}
-        blind = config.get("timbre_blind", False)
         std = np.array(weights["mfcc_std"], np.float32)
-        recell = ReCell(weights["feature_width"], mean, std, latent, **window, timbre_blind=blind)
+        recell = ReCell(weights["feature_width"], mean, std, latent, **recell_settings(config))
         recell.load_state_dict(weights["recell"])
         ae.eval()
         recell.eval()

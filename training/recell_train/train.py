@@ -150,9 +150,7 @@ class Run:
             self.mfcc_mean.astype(np.float32),
             self.mfcc_std.astype(np.float32),
             config.latent,
-            past=config.past_frames,
-            future=config.future_frames,
-            timbre_blind=config.timbre_blind,
+            **recell_settings(dataclasses.asdict(config)),
         )
         self.ae_optimizer = torch.optim.Adam(self.ae.parameters(), lr=config.learning_rate)
         self.recell_optimizer = torch.optim.Adam(self.recell.parameters(), lr=config.learning_rate)
@@ -481,6 +479,16 @@ class Run:
 
 def epoch_weights_path(run: Path, epoch: int) -> Path:
     return run / "epochs" / f"recell-{epoch:02d}.pt"
+
+
+def recell_settings(config: dict) -> dict:
+    """ReCell's window and reading from a run's settings (`TrainConfig` as a dict); weights from before a
+    setting existed have the paper's window and read every column."""
+    return {
+        "past": config.get("past_frames", PAST),
+        "future": config.get("future_frames", FUTURE),
+        "timbre_blind": config.get("timbre_blind", False),
+    }
 
 
 def saved_epochs(run: Path) -> list[int]:
