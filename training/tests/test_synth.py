@@ -83,6 +83,7 @@ def test_generation_is_deterministic(tiny_corpus, tmp_path, tiny_corpus_maker):
         (["--speaker-dbfs", "-12", "-30"], "--speaker-dbfs needs MIN <= MAX, not -12.0 -30.0"),
         (["--speaker-dbfs", "-30", "-2"], "--speaker-dbfs MAX -2.0 would clip"),
         (["--noise-snr", "30", "10"], "--noise-snr needs MIN <= MAX"),
+        (["--loudness-contour", "-1"], "--loudness-contour must be 0 dB or more, not -1.0"),
     ],
 )
 def test_bad_corpus_settings_are_named(tmp_path, flags, complaint):
@@ -216,6 +217,32 @@ def test_relative_level_makes_the_motion_independent_of_the_clips_level(skeleton
     relative = degrees_apart(channels(-16.0, True), channels(-41.0, True))
     absolute = degrees_apart(channels(-16.0, False), channels(-41.0, False))
     assert relative < 0.001 and absolute > 0.2, (relative, absolute)
+
+
+def test_a_loudness_contour_reshapes_the_speakers_level_and_the_motion_follows_it(skeleton_path):
+    """`loudness_contour_db` changes the level of the speaker's words, not what they say or when,
+    by about its standard deviation, and the generator's motion still couples to the audio."""
+    skeleton, synth = Skeleton.load(skeleton_path), Synthesizer()
+    wrists = [joint(skeleton_path, n) for n in WRISTS]
+    gains = []
+    for seed in range(2):
+        plans = [
+            ClipPlan(clip_seconds=(30.0, 30.0), partner_share=0.0, relative_level=True, loudness_contour_db=db)
+            for db in (0.0, 6.0)
+        ]
+        plain, contoured = (converse(np.random.default_rng([9, seed]), synth, plan) for plan in plans)
+        assert plain.speaker_words == contoured.speaker_words
+        in_words = np.zeros(plain.frames, bool)
+        for word in plain.speaker_words:
+            in_words[int(word.start * FPS) : int(word.end * FPS)] = True
+        change = (contoured.speaker_level_db - plain.speaker_level_db)[in_words]
+        assert 3.0 < change.std() < 9.0, change.std()
+        clip = make_clip(np.random.default_rng([9, seed]), synth, skeleton, plans[1])
+        with tempfile.TemporaryDirectory() as scratch:
+            recell.write_bvh(clip.channels, skeleton_path, Path(scratch) / "clip.bvh")
+            positions = recell.joint_positions(Path(scratch) / "clip.bvh")
+        gains.append(coupling(level_db(clip.audio, SAMPLE_RATE, len(positions)), positions, wrists)["gain"])
+    assert np.mean(gains) >= 0.3, gains
 
 
 def test_the_partner_share_decides_which_clips_have_a_partner():

@@ -77,6 +77,14 @@ def main(argv: list[str] | None = None) -> None:
         help="share of clips with a conversation partner, heard 14-24 dB under the speaker while the speaker "
         "listens (default 0.5; 0: the speaker alone, as a client's own microphone hears it)",
     )
+    parser.add_argument(
+        "--loudness-contour",
+        type=float,
+        default=0.0,
+        metavar="DB",
+        help="a slow random gain on the speaker's voice, this many dB of standard deviation, which the motion "
+        "follows, so that loudness varies in ways the TTS voices' rules do not (default 0: none)",
+    )
     args = parser.parse_args(argv)
     if not args.skeleton.is_file():
         sys.exit(f"error: no skeleton at {args.skeleton} (give --skeleton)")
@@ -93,6 +101,8 @@ def main(argv: list[str] | None = None) -> None:
     for flag, (low, high) in [("--speaker-dbfs", args.speaker_dbfs), ("--noise-snr", args.noise_snr)]:
         if low > high:
             sys.exit(f"error: {flag} needs MIN <= MAX, not {low} {high}")
+    if args.loudness_contour < 0:
+        sys.exit(f"error: --loudness-contour must be 0 dB or more, not {args.loudness_contour}")
     if args.speaker_dbfs[1] > -3:
         sys.exit(f"error: --speaker-dbfs MAX {args.speaker_dbfs[1]} would clip: at most -3 dBFS")
     real_recordings = []
@@ -122,6 +132,7 @@ def main(argv: list[str] | None = None) -> None:
         partner_share=args.partner_share,
         real_share=args.real_share,
         real_speech=args.real_speech,
+        loudness_contour_db=args.loudness_contour,
     )
     started = time.time()
     context = multiprocessing.get_context("spawn")
@@ -136,6 +147,7 @@ def main(argv: list[str] | None = None) -> None:
         "noise_snr_db": list(args.noise_snr),
         "reverb_share": args.reverb_share,
         "partner_share": args.partner_share,
+        "loudness_contour_db": args.loudness_contour,
         "clips": len(records),
         "hours": round(sum(r["seconds"] for r in records) / 3600, 3),
         "speaker_speech_hours": round(sum(r["speaker_speech_seconds"] for r in records) / 3600, 3),

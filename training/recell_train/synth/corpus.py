@@ -13,7 +13,11 @@ The motion generator hears the speaker's own dry track. With
 `relative_level` it hears it referenced to the speaker's median voiced level,
 so that a gesture follows how loud a phrase is for this speaker, not how near
 the microphone was; a model that hears the input through a level normaliser
-can learn that, and nothing else of the clip's level.
+can learn that, and nothing else of the clip's level. With
+`loudness_contour_db` the speaker's track first gets a slow random gain (about
+half a second between rises and falls), which the motion follows like any
+other loudness: the TTS voices' stress and phrasing follow rules, and a
+contour makes loudness a cue of its own, apart from what is said.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from math import gcd
 from pathlib import Path
 
 import numpy as np
+from scipy.ndimage import gaussian_filter1d
 from scipy.signal import butter, fftconvolve, resample_poly, sosfiltfilt
 
 from .motion import FPS, Skeleton, animate
@@ -33,6 +38,7 @@ from .sentences import SentenceMaker
 from .tts import ESPEAK_VOICES, FESTIVAL_VOICES, FLITE_VOICES, Synthesizer, Utterance, Voice
 
 SAMPLE_RATE = 44100  # as the GENEA 2022 recordings
+LOUDNESS_CONTOUR_SECONDS = 0.3  # the contour's smoothing, Gaussian sigma
 
 
 @dataclass
@@ -49,6 +55,7 @@ class ClipPlan:
     band_limit_share: float = 0.3
     real_share: float = 0.0  # share of training clips whose speaker is a real recording from real_speech
     real_speech: Path | None = None  # a folder of WAV files (those with a TextGrid beside them are left out)
+    loudness_contour_db: float = 0.0  # std of a slow random gain on the speaker's track, which the motion follows
 
 
 @dataclass
@@ -114,6 +121,16 @@ def room_response(rng: np.random.Generator) -> tuple[np.ndarray, dict]:
     tail *= 10 ** (-direct_to_reverberant_db / 20) / np.sqrt(np.sum(tail**2))
     tail[0] = 1.0
     return tail, {"reverb_rt60_s": round(rt60, 2), "direct_to_reverberant_db": round(direct_to_reverberant_db, 1)}
+
+
+def loudness_contour(rng: np.random.Generator, length: int, std_db: float) -> np.ndarray:
+    """(length,) gains at SAMPLE_RATE: a random level in dB, Gaussian-smoothed over LOUDNESS_CONTOUR_SECONDS
+    and scaled to `std_db`, so that a clip's loudness rises and falls in ways no TTS voice's rules make."""
+    frames = length // SAMPLE_RATE * FPS + 2
+    db = gaussian_filter1d(rng.standard_normal(frames), LOUDNESS_CONTOUR_SECONDS * FPS, mode="wrap")
+    db *= std_db / max(db.std(), 1e-9)
+    at = np.arange(length) * FPS / SAMPLE_RATE
+    return 10 ** (np.interp(at, np.arange(frames), db) / 20)
 
 
 def frame_rms(samples: np.ndarray, rate: int, frames: int) -> np.ndarray:
@@ -185,6 +202,9 @@ def converse(
         end = min(length, at + len(samples))
         track[at:end] += samples[: end - at]
 
+    # Drawn only when asked for, so that a corpus without it is the one made before.
+    if plan.loudness_contour_db > 0:
+        own *= loudness_contour(rng, length, plan.loudness_contour_db)
     speaker_dbfs = rng.uniform(*plan.speaker_dbfs)
     level = 10 ** (speaker_dbfs / 20) / rms(own[own != 0] if np.any(own) else own)
     own, other = own * level, other * level
