@@ -126,7 +126,7 @@ def room_response(rng: np.random.Generator) -> tuple[np.ndarray, dict]:
 def loudness_contour(rng: np.random.Generator, length: int, std_db: float) -> np.ndarray:
     """(length,) gains at SAMPLE_RATE: a random level in dB, Gaussian-smoothed over LOUDNESS_CONTOUR_SECONDS
     and scaled to `std_db`, so that a clip's loudness rises and falls in ways no TTS voice's rules make."""
-    frames = length // SAMPLE_RATE * FPS + 2
+    frames = length * FPS // SAMPLE_RATE + 2  # the last sample lies within the frames
     db = gaussian_filter1d(rng.standard_normal(frames), LOUDNESS_CONTOUR_SECONDS * FPS, mode="wrap")
     db *= std_db / max(db.std(), 1e-9)
     at = np.arange(length) * FPS / SAMPLE_RATE
