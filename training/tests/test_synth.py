@@ -22,7 +22,7 @@ from recell_train.synth.__main__ import DEFAULT_REAL_SPEECH
 from recell_train.synth.__main__ import main as synth_main
 from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, converse, level_db, make_clip
 from recell_train.synth.motion import FPS, HAND_SHAPES, Skeleton, gesture_pose, hand_shape
-from recell_train.synth.prosody import SpokenWord, analyse
+from recell_train.synth.prosody import SpokenWord, analyse, speaking_mask
 from recell_train.synth.real import RealSpeech, training_recordings, voiced_stretches
 from recell_train.synth.tts import ESPEAK_VOICES, Synthesizer, Voice
 
@@ -232,9 +232,7 @@ def test_a_loudness_contour_reshapes_the_speakers_level_and_the_motion_follows_i
         ]
         plain, contoured = (converse(np.random.default_rng([9, seed]), synth, plan) for plan in plans)
         assert plain.speaker_words == contoured.speaker_words
-        in_words = np.zeros(plain.frames, bool)
-        for word in plain.speaker_words:
-            in_words[int(word.start * FPS) : int(word.end * FPS)] = True
+        in_words = speaking_mask(plain.speaker_words, plain.frames).astype(bool)
         change = (contoured.speaker_level_db - plain.speaker_level_db)[in_words]
         assert 3.0 < change.std() < 9.0, change.std()
         clip = make_clip(np.random.default_rng([9, seed]), synth, skeleton, plans[1])

@@ -28,10 +28,9 @@ from math import gcd
 from pathlib import Path
 
 import numpy as np
-from scipy.ndimage import gaussian_filter1d
 from scipy.signal import butter, fftconvolve, resample_poly, sosfiltfilt
 
-from .motion import FPS, Skeleton, animate
+from .motion import FPS, Skeleton, animate, smooth_noise
 from .prosody import SpokenWord, relative_to_speaker
 from .real import RealSpeech
 from .sentences import SentenceMaker
@@ -124,11 +123,10 @@ def room_response(rng: np.random.Generator) -> tuple[np.ndarray, dict]:
 
 
 def loudness_contour(rng: np.random.Generator, length: int, std_db: float) -> np.ndarray:
-    """(length,) gains at SAMPLE_RATE: a random level in dB, Gaussian-smoothed over LOUDNESS_CONTOUR_SECONDS
-    and scaled to `std_db`, so that a clip's loudness rises and falls in ways no TTS voice's rules make."""
+    """(length,) gains at SAMPLE_RATE: a random level in dB, smooth over LOUDNESS_CONTOUR_SECONDS and of
+    standard deviation `std_db`, so that a clip's loudness rises and falls in ways no TTS voice's rules make."""
     frames = length * FPS // SAMPLE_RATE + 2  # the last sample lies within the frames
-    db = gaussian_filter1d(rng.standard_normal(frames), LOUDNESS_CONTOUR_SECONDS * FPS, mode="wrap")
-    db *= std_db / max(db.std(), 1e-9)
+    db = std_db * smooth_noise(rng, frames, LOUDNESS_CONTOUR_SECONDS)[:, 0]
     at = np.arange(length) * FPS / SAMPLE_RATE
     return 10 ** (np.interp(at, np.arange(frames), db) / 20)
 
