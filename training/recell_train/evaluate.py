@@ -238,9 +238,10 @@ def summary(items: list[dict], natural_hist: np.ndarray | None, wrists: list[int
 class Generator:
     """A bundle's reference model turning recordings into joint positions."""
 
-    def __init__(self, bundle: Path, scratch: Path) -> None:
+    def __init__(self, bundle: Path, scratch: Path, trained: Trained | None = None) -> None:
+        """`trained` in place of the bundle's own weights (a model of the same features and skeleton)."""
         self.bundle, self.scratch = bundle, scratch
-        self.trained = Trained.load(bundle / "weights.pt")
+        self.trained = trained or Trained.load(bundle / "weights.pt")
         description = json.loads((bundle / "bundle.json").read_text())
         skeleton = description["skeleton"]
         self.text_columns = description["input"]["text_columns"]

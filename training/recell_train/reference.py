@@ -43,6 +43,11 @@ class Trained:
             raise DataError(f"{path}: cannot read these weights ({error})") from error
         if not isinstance(weights, dict) or weights.get("format") != WEIGHTS_FORMAT:
             raise DataError(f"{path}: not a {WEIGHTS_FORMAT} file (was the run trained to the end?)")
+        return cls.from_weights(weights)
+
+    @classmethod
+    def from_weights(cls, weights: dict) -> Trained:
+        """From the contents of a weights.pt (for instance a run's, with another epoch's ReCell)."""
         codec = PoseCodec.from_json(weights["codec"])
         latent = weights["config"]["latent"]
         ae = WindowedAutoEncoder(codec.width, latent)

@@ -20,6 +20,7 @@ from recell_train import recell
 from recell_train.card import reading_line
 from recell_train.data import DataError
 from recell_train.diagnose import ARM_JOINTS, BANDS_HZ, study_bands
+from recell_train.epochs import main as epochs_main
 from recell_train.evaluate import evaluate_speech
 from recell_train.evaluate import main as evaluate_main
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
@@ -322,6 +323,36 @@ def test_evaluate_on_speech_without_motion(bundle, tmp_path):
         assert result[mode]["coupling_gain"] is None  # both are under 10.5 s
     with pytest.raises(DataError, match="no .wav recordings"):
         evaluate_speech(bundle, tmp_path / "nothing-here")
+
+
+def test_every_saved_epoch_is_scored_on_speech_as_its_own_bundle_would_be(run, bundle, tiny_corpus, tmp_path):
+    """`python -m recell_train.epochs`: each epoch's figures are what `evaluate --speech` gives the
+    bundle of that epoch, and against the run's own bundle the kept epoch differs by nothing."""
+    speech = tmp_path / "speech"
+    speech.mkdir()
+    for wav in (tiny_corpus / "val" / "wav").glob("*.wav"):  # 12-16 s: long enough for a coupling gain
+        shutil.copy(wav, speech / wav.name)
+    out = tmp_path / "epochs.json"
+    epochs_main([str(run), "--speech", str(speech), "--against", str(bundle), "--out", str(out)])
+    result = json.loads(out.read_text())
+    assert set(result["epochs"]) == {"1", "2"}
+    for epoch, figures in result["epochs"].items():
+        own = evaluate_speech(export(run, tmp_path / f"epoch-{epoch}", epoch=int(epoch)), speech)
+        assert figures["audio_only"] == own["audio_only"]
+        assert figures["per_recording"].keys() == own["recordings"].keys()
+        assert figures["audio_only"]["coupling_gain"] is not None
+    kept = result["epochs"][str(result["kept_epoch"])]["paired_gain_against"]
+    assert kept["mean"] == 0.0 and kept["higher_on"] == 0 and kept["recordings"] == len(list(speech.glob("*.wav")))
+    other = result["epochs"][str(3 - result["kept_epoch"])]
+    differences = [
+        figures["coupling_gain"] - result["against"]["per_recording"][name]["coupling_gain"]
+        for name, figures in other["per_recording"].items()
+    ]
+    assert other["paired_gain_against"]["mean"] == pytest.approx(np.mean(differences), abs=1e-4)
+    with pytest.raises(SystemExit, match="saved no such epoch .*01, 02"):
+        epochs_main([str(run), "--speech", str(speech), "--epochs", "7"])
+    with pytest.raises(SystemExit, match="--epochs 'x'"):
+        epochs_main([str(run), "--speech", str(speech), "--epochs", "x"])
 
 
 @pytest.fixture(scope="module")
