@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from recell_train import recell
 from recell_train.data import DataError
-from recell_train.evaluate import Generator, recording, standard_error, summary, talking
+from recell_train.evaluate import Generator, standard_error, summary, unscripted_recording
 from recell_train.export import export, with_epoch
 from recell_train.reference import Trained
 from recell_train.train import saved_epochs
@@ -45,11 +45,7 @@ def recordings_of(folder: Path) -> dict[str, dict]:
     wavs = sorted(folder.glob("*.wav"))
     if not wavs:
         raise DataError(f"{folder}: no .wav recordings")
-    audio = {}
-    for wav in wavs:
-        audio[wav.name] = {**recording(wav), "path": wav}
-        audio[wav.name]["speaking"] = talking(audio[wav.name]["level"])
-    return audio
+    return {wav.name: {**unscripted_recording(wav), "path": wav} for wav in wavs}
 
 
 def scored(generator: Generator, audio: dict[str, dict], features: dict[str, np.ndarray]) -> dict:

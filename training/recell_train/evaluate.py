@@ -265,6 +265,13 @@ def recording(wav: Path, frames: int | None = None) -> dict:
     return {"level": level_db(samples, rate, frames), "onsets": onsets}
 
 
+def unscripted_recording(wav: Path) -> dict:
+    """A recording without motion or transcript: where the speaker talks is found from the audio alone."""
+    audio = recording(wav)
+    audio["speaking"] = talking(audio["level"])
+    return audio
+
+
 def evaluate(bundle: Path, genea: Path, limit: int | None = None) -> dict:
     """On held-out clips, where the speaker talks is read from their transcript (the partner's
     speech is not theirs)."""
@@ -309,8 +316,7 @@ def evaluate_speech(bundle: Path, folder: Path) -> dict:
     with tempfile.TemporaryDirectory() as scratch:
         generator = Generator(bundle, Path(scratch))
         for wav in tqdm(wavs, desc="evaluate", unit="recording"):
-            audio = recording(wav)
-            audio["speaking"] = talking(audio["level"])
+            audio = unscripted_recording(wav)
             words = transcript_of(wav)
             per_file = {"seconds": round(len(audio["level"]) / FPS, 2), "transcript": words.name if words else None}
             for mode, transcript in (("audio_only", None), ("with_transcript", words)):
