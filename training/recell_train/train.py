@@ -73,6 +73,11 @@ class TrainConfig:
     # units of each coefficient's spread: a microphone's or room's colouring of the voice adds a
     # constant to the cepstrum, so the model learns not to rely on the corpus's voices' timbre.
     channel_augmentation: float = 0.0
+    # Per sub-sequence, the level's (c0's) swings about its mean over the window shrunk by a factor drawn
+    # uniformly from [1 - this, 1]: real voices in rooms swing their level less from syllable to syllable
+    # than the TTS voices (training/README.md, session 26), so the model learns to gesture from a flatter
+    # loudness too. 0: off.
+    level_contrast_augmentation: float = 0.0
     # The model reads of the MFCC only c0 (the level), with the transcript: `FrameEncoder`'s
     # timbre-blind form. The corpus times its gestures by the loudness alone, so the timbre can only
     # teach cues of its TTS voices. Run v23 (training/README.md): as good on the synthetic clips, no
@@ -315,7 +320,18 @@ class Run:
             x[no_text, :, text] = 0.0
             if self.config.channel_augmentation:  # no draws when off: earlier runs' draws stay as they were
                 x[:, :, 1 : self.corpus.mfcc_columns] += self.channel_offsets(len(chosen))
+            if self.config.level_contrast_augmentation:
+                x[:, :, 0] = self.flattened_level(x[:, :, 0])
         return x, target, previous
+
+    def flattened_level(self, level: torch.Tensor) -> torch.Tensor:
+        """(count, frames) c0 with its swings about each window's mean over the clip's own frames (not
+        the zero padding at its ends) shrunk by a factor per window (`level_contrast_augmentation`)."""
+        inside = level != 0.0
+        mean = (level * inside).sum(dim=1, keepdim=True) / inside.sum(dim=1, keepdim=True).clamp(min=1)
+        low = 1.0 - self.config.level_contrast_augmentation
+        factor = torch.from_numpy(self.rng.uniform(low, 1.0, (len(level), 1)).astype(np.float32))
+        return torch.where(inside, mean + factor * (level - mean), level)
 
     def channel_offsets(self, count: int) -> torch.Tensor:
         """(count, 1, mfcc - 1): a constant offset of MFCC 1.. per sub-sequence (`channel_augmentation`)."""

@@ -266,6 +266,34 @@ def test_channel_augmentation_colours_each_training_sub_sequence_with_one_consta
     assert not np.allclose(offsets[0], offsets[1]), "each sub-sequence draws its own"
 
 
+def test_level_contrast_augmentation_flattens_each_sub_sequence_level_about_its_own_mean(run, tmp_path):
+    """`level_contrast_augmentation` shrinks c0's swings about each sub-sequence's mean by one factor
+    per sub-sequence, drawn from [1 - a, 1]; the padding, the other columns and validation batches
+    are left as they are."""
+    corpus = data_module.load(run / "arrays")
+    training = Run(tmp_path, corpus, TrainConfig(level_contrast_augmentation=0.6, no_transcript_share=0.0))
+    features, latents, _, starts = training.sequences("trn")
+    chosen = starts[:64]
+    plain, _, _ = training.batch(features, latents, chosen, augment=False)
+    flattened, _, _ = training.batch(features, latents, chosen, augment=True)
+    assert torch.equal(flattened[:, :, 1:], plain[:, :, 1:])
+    level, flat = plain[:, :, 0].numpy(), flattened[:, :, 0].numpy()
+    padding = level == 0.0
+    assert padding.any(), "the first sub-sequences reach into the clip's padding"
+    assert np.all(flat[padding] == 0.0)
+    factors = []
+    for original, changed, pad in zip(level, flat, padding, strict=True):
+        inside = original[~pad]
+        swing = inside - inside.mean()
+        if not swing.any():  # a window in the TTS pauses' digital silence (c0 at its floor) has none
+            assert np.array_equal(changed, original)
+            continue
+        factor = float(np.dot(changed[~pad] - inside.mean(), swing) / np.dot(swing, swing))
+        assert np.allclose(changed[~pad], inside.mean() + factor * swing, atol=1e-3), "one factor per sub-sequence"
+        factors.append(factor)
+    assert 0.4 <= min(factors) < max(factors) <= 1.0
+
+
 def test_missing_clip_files_are_named(tiny_corpus, tmp_path):
     broken = tmp_path / "broken"
     shutil.copytree(tiny_corpus, broken)
