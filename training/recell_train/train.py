@@ -75,8 +75,8 @@ class TrainConfig:
     channel_augmentation: float = 0.0
     # Per sub-sequence, the level's (c0's) swings about its mean over the window shrunk by a factor drawn
     # uniformly from [1 - this, 1]: real voices in rooms swing their level less from syllable to syllable
-    # than the TTS voices (training/README.md, session 26), so the model learns to gesture from a flatter
-    # loudness too. 0: off.
+    # than the TTS voices, so the model might learn to gesture from a flatter loudness too. Run v32
+    # (training/README.md): on real voices it moved no more and followed them less; off by default.
     level_contrast_augmentation: float = 0.0
     # The model reads of the MFCC only c0 (the level), with the transcript: `FrameEncoder`'s
     # timbre-blind form. The corpus times its gestures by the loudness alone, so the timbre can only
