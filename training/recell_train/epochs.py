@@ -32,7 +32,7 @@ from tqdm import tqdm
 
 from recell_train import recell
 from recell_train.data import DataError
-from recell_train.evaluate import Generator, standard_error, summary, unscripted_recording
+from recell_train.evaluate import Generator, speech_recordings, standard_error, summary, unscripted_recording
 from recell_train.export import export, with_epoch
 from recell_train.reference import Trained
 from recell_train.train import saved_epochs
@@ -42,10 +42,7 @@ PER_RECORDING = ("coupling_gain", "wrist_speed_speaking_cm_s", "frozen_longest_s
 
 def recordings_of(folder: Path) -> dict[str, dict]:
     """Each recording's loudness, onsets and talking frames, by file name."""
-    wavs = sorted(folder.glob("*.wav"))
-    if not wavs:
-        raise DataError(f"{folder}: no .wav recordings")
-    return {wav.name: {**unscripted_recording(wav), "path": wav} for wav in wavs}
+    return {wav.name: {**unscripted_recording(wav), "path": wav} for wav in speech_recordings(folder)}
 
 
 def scored(generator: Generator, audio: dict[str, dict], features: dict[str, np.ndarray]) -> dict:

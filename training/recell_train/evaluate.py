@@ -305,12 +305,18 @@ def transcript_of(wav: Path) -> Path | None:
     return None
 
 
-def evaluate_speech(bundle: Path, folder: Path) -> dict:
-    """Motion statistics of a bundle on recordings without motion, per file and over all: audio
-    only over every recording, and both modes over the recordings that have a transcript."""
+def speech_recordings(folder: Path) -> list[Path]:
+    """The .wav recordings of a folder of speech, in name order; a folder without any is an error."""
     wavs = sorted(folder.glob("*.wav"))
     if not wavs:
         raise DataError(f"{folder}: no .wav recordings")
+    return wavs
+
+
+def evaluate_speech(bundle: Path, folder: Path) -> dict:
+    """Motion statistics of a bundle on recordings without motion, per file and over all: audio
+    only over every recording, and both modes over the recordings that have a transcript."""
+    wavs = speech_recordings(folder)
     modes: dict[str, list[dict]] = {"audio_only": [], "transcribed_audio_only": [], "with_transcript": []}
     results: dict = {"data": str(folder), "recordings": {}}
     with tempfile.TemporaryDirectory() as scratch:
