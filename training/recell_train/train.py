@@ -28,6 +28,7 @@ from torch import nn
 from tqdm import tqdm
 
 from recell_train import data as data_module
+from recell_train import loss_plot
 from recell_train.data import Corpus, DataError, PoseCodec
 from recell_train.models import FUTURE, PAST, ReCell, WindowedAutoEncoder
 from recell_train.recell import RecellError
@@ -522,46 +523,6 @@ def cpu_name() -> str:
     return platform.machine()
 
 
-def recell_loss_title(config: TrainConfig) -> str:
-    """The ReCell loss panel's title: the terms this run's loss had."""
-    arms = f" + {config.arm_loss_weight:g} x the same on the arms" if config.arm_loss_weight else ""
-    return f"ReCell (MSE + {config.difference_loss_weight:g} diff MSE{arms}), {config.sequence} frames"
-
-
-def plot_losses(out: Path, config: TrainConfig) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    records = [json.loads(line) for line in (out / "log.jsonl").read_text().splitlines()]
-    fig, axes = plt.subplots(1, 3, figsize=(13, 3.2))
-    for ax, stage, title in zip(
-        axes, ["ae", "recell"], ["auto-encoder (MSE)", recell_loss_title(config)], strict=False
-    ):
-        rows = [r for r in records if r["stage"] == stage]
-        for key in ("train_loss", "val_loss"):
-            points = [(r["epoch"], r[key]) for r in rows if r[key] is not None]
-            if points:
-                ax.plot(*zip(*points, strict=True), label=key.replace("_loss", ""))
-        ax.set_title(title, fontsize=9)
-        ax.set_xlabel("epoch")
-        ax.set_yscale("log")
-        if ax.lines:  # a run that took its auto-encoder from another has no auto-encoder epochs
-            ax.legend(fontsize=8)
-    checked = [r for r in records if r["stage"] == "recell" and "free_mse" in r]
-    if checked:
-        epochs = [r["epoch"] for r in checked]
-        axes[2].plot(epochs, [r["free_mse"] for r in checked], label="latent MSE")
-        axes[2].plot(epochs, [r["motion_ratio"] for r in checked], label="motion / ground truth")
-        axes[2].set_title("ReCell running freely on held-out clips", fontsize=9)
-        axes[2].set_xlabel("epoch")
-        axes[2].legend(fontsize=8)
-    fig.tight_layout()
-    fig.savefig(out / "loss.png", dpi=90)
-    plt.close(fig)
-
-
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(
         prog="python -m recell_train.train", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -616,7 +577,7 @@ def run_training(args) -> Path:
         run.take_auto_encoder(args.ae_from)
     run.train_ae()
     run.train_recell()
-    plot_losses(args.out, config)
+    loss_plot.plot_losses(args.out, config)
     path = run.save_weights()
     print(f"weights in {path}", flush=True)
     return path
