@@ -103,8 +103,11 @@ pub const MIN_OUTBOUND_QUEUE: usize = 16;
 /// What one client may do.
 #[derive(Debug, Clone, Args)]
 pub struct Limits {
-    /// Sessions served at once; one more is refused with `server_full`.
-    #[arg(long, env = "RECELL_MAX_SESSIONS", default_value_t = 128)]
+    /// Sessions served at once; one more is refused with `server_full`. A
+    /// ceiling on memory (about 0.65 MB a session), not on CPU: admission by
+    /// load (`--max-cpu-load`) is what keeps the admitted sessions on time,
+    /// and one fast core holds over 128 (benches/BENCHMARKS.md).
+    #[arg(long, env = "RECELL_MAX_SESSIONS", default_value_t = 1024)]
     pub max_sessions: usize,
     /// Admission by measured load: a new session is refused with
     /// `server_full` (and `/readyz` answers 503) when the load measured now,
