@@ -1,6 +1,7 @@
 """python -m recell_train.card --bundle DIR --corpus CORPUS [--latency-table TABLE.md]: write the
 bundle's MODEL_CARD.md from what the bundle and its corpus record (bundle.json, metrics.json and
-speech-metrics.json from recell_train.evaluate --data and --speech, corpus.json from the generator),
+speech-metrics.json from recell_train.evaluate --data and --speech, voices-metrics.json where it was evaluated
+on the set of recell_train.voices too, corpus.json from the generator),
 with the latency table of recell_train.latency when one is given, and copy the run's loss curves
 beside it."""
 
@@ -40,10 +41,33 @@ def corpus_section(corpus: dict) -> str:
         f"{corpus['speaker_speech_hours']} h are the target speaker's words and {corpus['partner_speech_hours']} h "
         f"a partner's; generated in {corpus['generation_seconds']} s with seed {corpus['seed']}.\n"
         f"- Speaker voices by engine: " + ", ".join(f"{n} {e}" for e, n in sorted(engines.items())) + ".\n"
-        f"- {partner} clips hold partner speech (another voice, 14–24 dB quieter, not in the transcript; the target "
-        f"speaker listens); {noisy} have background noise (white, pink or brown, SNR 15–40 dB); {limited} are "
-        "band-limited to 8 kHz; every sentence has its own level (−6 to +3 dB).\n"
+        f"- {partner_clause(partner)}; {noisy} have background noise (white, pink or brown, SNR 15–40 dB); "
+        f"{limited} are band-limited to 8 kHz; every sentence has its own level (−6 to +3 dB).\n"
+        f"- {level_clause(corpus)}\n"
     )
+
+
+def partner_clause(partner_clips: int) -> str:
+    if not partner_clips:
+        return "No clip holds partner speech (the target speaker talks alone)"
+    return (
+        f"{partner_clips} clips hold partner speech (another voice, 14–24 dB quieter, not in the transcript; the "
+        "target speaker listens)"
+    )
+
+
+def level_clause(corpus: dict) -> str:
+    """The speaker's level and what the motion follows of it (synth/corpus.py; older corpora record less)."""
+    low, high = corpus.get("speaker_dbfs", (-22.0, -16.0))
+    clause = f"The speaker's level over their speech is drawn from {low:g} to {high:g} dBFS per clip"
+    if corpus.get("relative_level"):
+        clause += "; the motion follows the level relative to the speaker's own median, not how near the microphone was"
+    if corpus.get("loudness_contour_db"):
+        clause += (
+            f"; the speaker's track rises and falls by a slow random gain ({corpus['loudness_contour_db']:g} dB"
+            " standard deviation), which the motion follows"
+        )
+    return clause + "."
 
 
 def metrics_table(metrics: dict, modes: list[tuple[str, str]]) -> str:
@@ -78,19 +102,34 @@ def heard(recordings: dict, corpus: dict) -> str:
     )
 
 
+# evaluate --speech outputs a card reports, with what each set is: ../shared/data/speech-real (the recordings the
+# issue named), and the larger real-voice validation set of `recell_train.voices`
+SPEECH_EVALUATIONS = [
+    ("speech-metrics.json", ""),
+    ("voices-metrics.json", "the real-voice validation set of `python -m recell_train.voices`: "),
+]
+
+
 def speech_section(bundle: Path, corpus: dict) -> str:
-    """The table of metrics on real recordings, when the bundle was evaluated on them."""
-    path = bundle / "speech-metrics.json"
-    if not path.is_file():
+    """The tables of metrics on real recordings, one for each set the bundle was evaluated on."""
+    sections = [speech_table(bundle / name, intro, corpus) for name, intro in SPEECH_EVALUATIONS]
+    sections = [section for section in sections if section]
+    if not sections:
         return "Not evaluated on real recordings (`python -m recell_train.evaluate --speech DIR`)."
+    return "\n\n".join(sections)
+
+
+def speech_table(path: Path, intro: str, corpus: dict) -> str | None:
+    if not path.is_file():
+        return None
     speech = json.loads(path.read_text())
     recordings = speech["recordings"]
     seconds = sum(r["seconds"] for r in recordings.values())
     with_words = sum(1 for r in recordings.values() if r["transcript"])
     return (
-        f"On {len(recordings)} real recordings of human speech ({seconds / 60:.1f} min, `{Path(speech['data']).name}`; "
-        f"{with_words} with word transcripts), {heard(recordings, corpus)}, computed by "
-        "`python -m recell_train.evaluate --speech` (`speech-metrics.json` beside this card holds every "
+        f"On {intro}{len(recordings)} real recordings of human speech ({seconds / 60:.1f} min, "
+        f"`{Path(speech['data']).name}`; {with_words} with word transcripts), {heard(recordings, corpus)}, computed by "
+        f"`python -m recell_train.evaluate --speech` (`{path.name}` beside this card holds every "
         "recording's figures):\n\n" + metrics_table(speech, SPEECH_MODES)
     )
 
@@ -162,13 +201,20 @@ def selection_line(provenance: dict) -> str:
     if not selected:
         return autoencoder + "The ReCell weights are those of the last epoch."
     if selected.get("chosen_after_the_run"):
-        return autoencoder + f"The ReCell weights are those of epoch {selected['epoch']}, chosen after the run."
+        return autoencoder + (
+            f"The ReCell weights are those of epoch {selected['epoch']}, chosen after the run (`export --epoch`; "
+            "training/README.md says on what)."
+        )
     return autoencoder + (
         f"The ReCell weights are those of epoch {selected['epoch']}, kept by the free-running check after every "
         f"epoch (held-out clips run freely from a zero start: the lowest latent MSE among epochs whose poses "
         f"move at least {provenance['config']['selection_motion_ratio']} as much as the ground truth's; this one: "
         f"MSE {selected['free_mse']:.4f}, motion ratio {selected['motion_ratio']:.2f})."
     )
+
+
+LOOKAHEAD_HEADING = "## Lookahead and latency\n"
+LIMITS_HEADING = "## Limits\n"
 
 
 def lookahead_section(timing: dict, latency_table: Path | None) -> str:
@@ -189,6 +235,17 @@ def lookahead_section(timing: dict, latency_table: Path | None) -> str:
             + latency_table.read_text().strip()
         )
     return text
+
+
+def update_lookahead(bundle: Path, latency_table: Path) -> Path:
+    """Rewrites only the *Lookahead and latency* section of the bundle's card, with a new table: for a bundle
+    whose corpus and run are no longer at hand when other bundles are added beside it."""
+    path = bundle / "MODEL_CARD.md"
+    card = path.read_text()
+    start, end = card.index(LOOKAHEAD_HEADING) + len(LOOKAHEAD_HEADING), card.index(LIMITS_HEADING)
+    section = lookahead_section(recell.bundle_timing(bundle), latency_table)
+    path.write_text(card[:start] + section + "\n\n" + card[end:])
+    return path
 
 
 def write_card(bundle: Path, corpus_dir: Path, run: Path | None, latency_table: Path | None = None) -> Path:
@@ -263,11 +320,10 @@ motion follows its own speech.
 ### Real voices
 {speech_section(bundle, corpus)}
 
-## Lookahead and latency
-{lookahead_section(timing, latency_table)}
+{LOOKAHEAD_HEADING}{lookahead_section(timing, latency_table)}
 
-## Limits
-- Synthetic voices and procedural motion only: expect the generator's gesture repertoire, not human variety.
+{LIMITS_HEADING}- Synthetic voices and procedural motion only: expect the generator's gesture repertoire, not human
+  variety.
 - English text features (characters seen in the synthetic transcripts); other characters become UNK.
 - Poses trail the speech by {timing["latency_frames"]} frames (*Lookahead and latency*); send the audio
   ahead of playback where it is known in advance (TTS), or choose a model that looks less far ahead.
@@ -280,11 +336,23 @@ motion follows its own speech.
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m recell_train.card", description=__doc__)
     parser.add_argument("--bundle", type=Path, required=True)
-    parser.add_argument("--corpus", type=Path, required=True, help="the synthetic corpus (its corpus.json)")
+    parser.add_argument("--corpus", type=Path, help="the synthetic corpus (its corpus.json)")
     parser.add_argument("--run", type=Path, help="the training run, for its loss curves")
     parser.add_argument("--latency-table", type=Path, help="the table of python -m recell_train.latency")
+    parser.add_argument(
+        "--only-latency",
+        action="store_true",
+        help="rewrite only the card's *Lookahead and latency* section with --latency-table (no corpus needed)",
+    )
     args = parser.parse_args(argv)
-    print(write_card(args.bundle, args.corpus, args.run, args.latency_table))
+    if args.only_latency:
+        if args.latency_table is None:
+            parser.error("--only-latency needs --latency-table")
+        print(update_lookahead(args.bundle, args.latency_table))
+    elif args.corpus is None:
+        parser.error("--corpus is needed to write a whole card (or give --only-latency)")
+    else:
+        print(write_card(args.bundle, args.corpus, args.run, args.latency_table))
 
 
 if __name__ == "__main__":

@@ -7,7 +7,8 @@ DIR/metrics.json. With --speech: on a folder of speech recordings without
 motion (every *.wav in it; a .TextGrid or .tsv of the same name adds the
 transcript mode), per recording and over all, written to --out or printed.
 The figures over all clips also go into the "metrics" of DIR/bundle.json
-("validation" and "real_speech"), which `GET /v1/model` reports.
+("validation" and "real_speech", or the key of --record-as), which `GET /v1/model`
+reports.
 
 All metrics work on 3-D joint positions (from `recell positions`):
 - average acceleration and jerk (second and third finite differences, norm
@@ -351,6 +352,12 @@ def main(argv: list[str] | None = None) -> None:
     source.add_argument("--speech", type=Path, help="folder of speech recordings without motion")
     parser.add_argument("--limit", type=int, help="with --data: evaluate on the first N held-out clips only")
     parser.add_argument("--out", type=Path, help="JSON file to write (--data: default DIR/metrics.json)")
+    parser.add_argument(
+        "--record-as",
+        metavar="KEY",
+        help='the key of bundle.json\'s "metrics" that keeps the figures (default: "validation" with --data, '
+        '"real_speech" with --speech), so that a second set of recordings does not replace the first',
+    )
     args = parser.parse_args(argv)
     try:
         metrics = (
@@ -362,7 +369,7 @@ def main(argv: list[str] | None = None) -> None:
     if out:
         out.write_text(json.dumps(metrics, indent=2) + "\n")
     overall = {k: v for k, v in metrics.items() if k != "recordings"}
-    record_in_bundle(args.bundle, "validation" if args.data else "real_speech", overall)
+    record_in_bundle(args.bundle, args.record_as or ("validation" if args.data else "real_speech"), overall)
     print(json.dumps(overall, indent=2))
 
 

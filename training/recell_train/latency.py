@@ -2,8 +2,9 @@
 bundle: how far it looks ahead (its window's future frames, its smoothing's lookahead, the algorithmic
 latency that follows, in frames and milliseconds, as `recell bundle-info` computes it) against what that
 costs in motion, from the bundle's evaluations (metrics.json of `evaluate --data`, speech-metrics.json of
-`evaluate --speech`): wrist speed while the speaker talks, jerk, coupling gain and the longest frozen
-stretch, with the transcript and audio only, on the held-out synthetic clips and on the real recordings.
+`evaluate --speech`, voices-metrics.json of the same on the set of `recell_train.voices`): wrist speed while the
+speaker talks, jerk, coupling gain and the longest frozen stretch, with the transcript and audio only, on the
+held-out synthetic clips and on the real recordings.
 The same table goes into training/README.md and the model cards (`card --latency-table`)."""
 
 from __future__ import annotations
@@ -20,10 +21,11 @@ COLUMNS = [
     ("coupling_gain", "coupling gain"),
     ("frozen_longest_s", "longest frozen stretch, s"),
 ]
-# (evaluation file, its two modes: with the transcript, audio only)
+# (evaluation file, what it was evaluated on, its modes: with the transcript and audio only, or audio only)
 EVALUATIONS = [
     ("metrics.json", "held-out synthetic clips", ("with_transcript", "audio_only")),
     ("speech-metrics.json", "real recordings with words", ("with_transcript", "transcribed_audio_only")),
+    ("voices-metrics.json", "the 17 recordings of `recell_train.voices`, audio only", ("audio_only",)),
 ]
 
 
@@ -46,15 +48,26 @@ def row(bundle: Path) -> str:
     return f"| `{timing['name']}` | " + " | ".join(cells) + " |"
 
 
-def truth_row(bundles: list[Path]) -> list[str]:
-    """The held-out clips' own motion, for scale (every bundle here is evaluated on the same clips)."""
-    evaluated = [bundle / "metrics.json" for bundle in bundles if (bundle / "metrics.json").is_file()]
-    if not evaluated:
-        return []
-    natural = json.loads(evaluated[0].read_text())["natural"]
-    cells = ["–", "–", "–"] + ["–" if natural.get(key) is None else f"{natural[key]:g}" for key, _ in COLUMNS]
-    cells += ["–"] * len(COLUMNS)
-    return ["| ground truth of the held-out clips | " + " | ".join(cells) + " |"]
+def truth_rows(bundles: list[Path]) -> list[str]:
+    """The held-out clips' own motion, for scale: one row for each set of clips the bundles were evaluated
+    on (bundles from different corpora have different held-out clips), naming its bundles when there are
+    several."""
+    clip_sets: dict[str, tuple[dict, list[str]]] = {}
+    for bundle in bundles:
+        path = bundle / "metrics.json"
+        if path.is_file():
+            natural = json.loads(path.read_text())["natural"]
+            name = recell.bundle_timing(bundle)["name"]
+            clip_sets.setdefault(json.dumps(natural, sort_keys=True), (natural, []))[1].append(name)
+    rows = []
+    for natural, names in clip_sets.values():
+        label = "ground truth of the held-out clips"
+        if len(clip_sets) > 1:
+            label += " of " + ", ".join(f"`{name}`" for name in names)
+        cells = ["–", "–", "–"] + ["–" if natural.get(key) is None else f"{natural[key]:g}" for key, _ in COLUMNS]
+        cells += ["–"] * (len(COLUMNS) * (len(EVALUATIONS) - 1))
+        rows.append(f"| {label} | " + " | ".join(cells) + " |")
+    return rows
 
 
 def table(bundles: list[Path]) -> str:
@@ -62,7 +75,7 @@ def table(bundles: list[Path]) -> str:
     for _, where, _ in EVALUATIONS:
         header += [f"{where}: {label}" for _, label in COLUMNS]
     lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
-    lines += [row(bundle) for bundle in bundles] + truth_row(bundles)
+    lines += [row(bundle) for bundle in bundles] + truth_rows(bundles)
     return "\n".join(lines) + "\n\nEach pair: with the transcript / audio only.\n"
 
 

@@ -351,6 +351,14 @@ def test_evaluate_on_speech_without_motion(bundle, tmp_path):
         assert result[mode]["coupling_gain"] is None  # both are under 10.5 s
     with pytest.raises(DataError, match="no .wav recordings"):
         evaluate_speech(bundle, tmp_path / "nothing-here")
+    others = tmp_path / "others"
+    others.mkdir()
+    shutil.copy(SPEECH / "bobby.wav", others / "bobby.wav")
+    evaluate_main(["--bundle", str(bundle), "--speech", str(others), "--record-as", "real_voices"])
+    kept = json.loads((bundle / "bundle.json").read_text())["metrics"]
+    assert kept["real_speech"] == recorded, "a second set of recordings is kept beside the first"
+    assert kept["real_voices"]["audio_only"]["wrist_speed_speaking_cm_s"] >= 0.0
+    assert kept["real_voices"] != recorded
 
 
 def test_every_saved_epoch_is_scored_on_speech_as_its_own_bundle_would_be(run, bundle, tiny_corpus, tmp_path):

@@ -5,14 +5,17 @@ with and the latency its window and smoothing give."""
 from __future__ import annotations
 
 import json
+import shutil
 from pathlib import Path
 
 import jsonschema
 import pytest
 
 from recell_train import recell
+from recell_train.card import LIMITS_HEADING, LOOKAHEAD_HEADING, update_lookahead
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, parity
 from recell_train.infer import speech_features
+from recell_train.latency import table
 from recell_train.reference import Trained
 
 ROOT = Path(__file__).resolve().parents[2]
@@ -47,3 +50,38 @@ def test_the_bundle_is_small_and_documented(bundle):
     assert str(metrics["with_transcript"]["jerk_cm_s3"]) in card
     timing = recell.bundle_timing(bundle)
     assert f"leaves {timing['latency_frames']} frames ({timing['latency_ms']:.0f} ms)" in card
+
+
+def test_the_latency_table_scales_each_bundle_by_the_clips_it_was_evaluated_on(tmp_path):
+    bundles = [tmp_path / bundle.name for bundle in BUNDLES]
+    for shipped, copy in zip(BUNDLES, bundles, strict=True):
+        shutil.copytree(shipped, copy)
+    metrics = json.loads((bundles[1] / "metrics.json").read_text())
+    metrics["natural"] = {**metrics["natural"], "jerk_cm_s3": 1234.5}  # as if from another corpus's clips
+    (bundles[1] / "metrics.json").write_text(json.dumps(metrics))
+    naturals = [json.loads((bundle / "metrics.json").read_text())["natural"] for bundle in bundles]
+    truth = [line for line in table(bundles).splitlines() if line.startswith("| ground truth")]
+    assert [line.split(" | ")[0] for line in truth] == [
+        "| ground truth of the held-out clips of `default`",
+        "| ground truth of the held-out clips of `low-latency`",
+    ]
+    for line, natural in zip(truth, naturals, strict=True):
+        assert f"| {natural['jerk_cm_s3']:g} |" in line
+    (alone,) = [line for line in table(bundles[:1] * 2).splitlines() if line.startswith("| ground truth")]
+    assert alone.startswith("| ground truth of the held-out clips | ")
+
+
+def test_a_cards_latency_section_is_rewritten_alone(tmp_path):
+    bundle = tmp_path / "default"
+    shutil.copytree(BUNDLES[0], bundle)
+    card = (bundle / "MODEL_CARD.md").read_text()
+    table_file = tmp_path / "table.md"
+    table_file.write_text(table(BUNDLES))
+    update_lookahead(bundle, table_file)
+    updated = (bundle / "MODEL_CARD.md").read_text()
+    before, after = card.split(LOOKAHEAD_HEADING)[0], card.split(LIMITS_HEADING)[1]
+    assert updated.startswith(before + LOOKAHEAD_HEADING) and updated.endswith(LIMITS_HEADING + after)
+    section = updated[len(before) : -len(after)]
+    timing = recell.bundle_timing(bundle)
+    assert f"leaves {timing['latency_frames']} frames ({timing['latency_ms']:.0f} ms)" in section
+    assert table_file.read_text().strip() in section
