@@ -230,8 +230,8 @@ def lookahead_section(timing: dict, latency_table: Path | None) -> str:
     )
     if latency_table is not None:
         text += (
-            "\n\nThe bundles trained the same way with other windows, measured the same way "
-            "(`python -m recell_train.latency`; training/README.md says how each was made):\n\n"
+            "\n\nThe bundles trained the same way with other windows, and the shipped ones, measured the same way "
+            "(`python -m recell_train.latency`; training/README.md says how each was made and on which clips):\n\n"
             + latency_table.read_text().strip()
         )
     return text

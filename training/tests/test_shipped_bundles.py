@@ -12,7 +12,7 @@ import jsonschema
 import pytest
 
 from recell_train import recell
-from recell_train.card import LIMITS_HEADING, LOOKAHEAD_HEADING, update_lookahead
+from recell_train.card import LIMITS_HEADING, LOOKAHEAD_HEADING, SPEECH_EVALUATIONS, update_lookahead
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, parity
 from recell_train.infer import speech_features
 from recell_train.latency import table
@@ -50,6 +50,9 @@ def test_the_bundle_is_small_and_documented(bundle):
     assert str(metrics["with_transcript"]["jerk_cm_s3"]) in card
     timing = recell.bundle_timing(bundle)
     assert f"leaves {timing['latency_frames']} frames ({timing['latency_ms']:.0f} ms)" in card
+    for name, _ in SPEECH_EVALUATIONS:
+        if (bundle / name).is_file():
+            assert f"(`{name}` beside this card holds every recording's figures)" in card
 
 
 def test_the_latency_table_scales_each_bundle_by_the_clips_it_was_evaluated_on(tmp_path):
