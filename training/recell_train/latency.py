@@ -33,8 +33,7 @@ def pair(values: dict, key: str, modes: tuple[str, str]) -> str:
     return " / ".join("–" if values[mode].get(key) is None else f"{values[mode][key]:g}" for mode in modes)
 
 
-def row(bundle: Path) -> str:
-    timing = recell.bundle_timing(bundle)
+def row(bundle: Path, timing: dict) -> str:
     smoothing, frames = timing["smoothing"], timing["latency_frames"]
     cells = [
         str(timing["window"]["future"]),
@@ -48,16 +47,15 @@ def row(bundle: Path) -> str:
     return f"| `{timing['name']}` | " + " | ".join(cells) + " |"
 
 
-def truth_rows(bundles: list[Path]) -> list[str]:
+def truth_rows(bundles: list[Path], names: list[str]) -> list[str]:
     """The held-out clips' own motion, for scale: one row for each set of clips the bundles were evaluated
     on (bundles from different corpora have different held-out clips), naming its bundles when there are
     several."""
     clip_sets: dict[str, tuple[dict, list[str]]] = {}
-    for bundle in bundles:
+    for bundle, name in zip(bundles, names, strict=True):
         path = bundle / "metrics.json"
         if path.is_file():
             natural = json.loads(path.read_text())["natural"]
-            name = recell.bundle_timing(bundle)["name"]
             clip_sets.setdefault(json.dumps(natural, sort_keys=True), (natural, []))[1].append(name)
     rows = []
     for natural, names in clip_sets.values():
@@ -75,7 +73,9 @@ def table(bundles: list[Path]) -> str:
     for _, where, _ in EVALUATIONS:
         header += [f"{where}: {label}" for _, label in COLUMNS]
     lines = ["| " + " | ".join(header) + " |", "|---" * len(header) + "|"]
-    lines += [row(bundle) for bundle in bundles] + truth_rows(bundles)
+    timings = [recell.bundle_timing(bundle) for bundle in bundles]
+    lines += [row(bundle, timing) for bundle, timing in zip(bundles, timings, strict=True)]
+    lines += truth_rows(bundles, [timing["name"] for timing in timings])
     return "\n".join(lines) + "\n\nEach pair: with the transcript / audio only.\n"
 
 
