@@ -31,6 +31,18 @@ METRIC_ROWS = [
 
 
 def corpus_section(corpus: dict) -> str:
+    """The card's description of the corpus; a mixed one (`recell_train.mix`) part by part."""
+    if "parts" not in corpus:
+        return single_corpus_section(corpus)
+    parts = corpus["parts"]
+    lines = [f"- {len(parts)} synthetic corpora together (`python -m recell_train.mix`), {corpus['hours']} h:"]
+    for number, part in enumerate(parts, start=1):
+        lines.append(f"  - corpus {number}:")
+        lines += ["    " + line for line in single_corpus_section(part).splitlines()]
+    return "\n".join(lines) + "\n"
+
+
+def single_corpus_section(corpus: dict) -> str:
     engines = Counter(c["speaker"].split(":")[0] for c in corpus["clip_list"])
     partner = sum(1 for c in corpus["clip_list"] if c["partner"])
     noisy = sum(1 for c in corpus["clip_list"] if "noise_snr_db" in c)
