@@ -3,8 +3,9 @@ corpora as one, for training on all of them (`train --data DIR`).
 
 DIR gets the GENEA layout (trn/ and val/, each with wav/, tsv/ and bvh/) filled
 with symbolic links to the corpora's files, so nothing is copied: the first
-corpus's clips keep their names, those of the k-th after it are prefixed
-`partK_` (part2_, part3_, ...), so no two clips collide. DIR/corpus.json holds
+corpus's clips keep their names, those of each later one are prefixed with
+its folder's name (corpus folder `v7`: `v7_trn_synth_0000`), so the names say
+where a clip came from and no two collide. DIR/corpus.json holds
 each corpus's own corpus.json under `parts`, with the totals over all of them,
 the real recordings any of them speaks and the clip list under the new names, which the model card describes part by
 part (`recell_train.card`).
@@ -14,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -25,9 +27,13 @@ class MixError(ValueError):
     pass
 
 
-def prefix(part: int) -> str:
-    """The name prefix of the clips of the `part`-th corpus (0 is the first, which keeps its names)."""
-    return "" if part == 0 else f"part{part + 1}_"
+def prefixes(corpora: list[Path]) -> list[str]:
+    """The name prefix of each corpus's clips: none for the first, the folder's name for the others."""
+    names = [Path(os.path.abspath(folder)).name for folder in corpora[1:]]
+    for name in names:
+        if names.count(name) > 1:
+            raise MixError(f"two corpora are folders named {name!r}: their clips' names would collide")
+    return ["", *(f"{name}_" for name in names)]
 
 
 def read_corpus(folder: Path) -> dict:
@@ -65,11 +71,12 @@ def mix(corpora: list[Path], out: Path) -> dict:
         raise MixError("give at least two corpora to mix")
     if out.exists() and any(out.iterdir()):
         raise MixError(f"{out}: exists and is not empty")
+    tags = prefixes(corpora)
     parts = [read_corpus(folder) for folder in corpora]
     clip_list = []
-    for index, (folder, part) in enumerate(zip(corpora, parts, strict=True)):
-        link_clips(folder, out, prefix(index))
-        clip_list += [{**clip, "name": prefix(index) + clip["name"]} for clip in part["clip_list"]]
+    for folder, part, tag in zip(corpora, parts, tags, strict=True):
+        link_clips(folder, out, tag)
+        clip_list += [{**clip, "name": tag + clip["name"]} for clip in part["clip_list"]]
     summary = {
         "parts": [{"path": str(folder.resolve()), **part} for folder, part in zip(corpora, parts, strict=True)],
         "clips": len(clip_list),
