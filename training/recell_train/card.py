@@ -197,7 +197,9 @@ def loss_terms(config: dict) -> str:
 
 
 def schedule(config: dict) -> str:
-    zeroing = f"zeroing schedule (the fed-back latent zeroed with p = {config['feedback_probability']})"
+    zeroing = f"zeroing schedule (the fed-back latent zeroed with p = {config['feedback_probability']}"
+    noise = config.get("feedback_noise", 0.0)
+    zeroing += f"; Gaussian noise of standard deviation {noise} added to whatever is fed back)" if noise else ")"
     if config["recell_epochs"] <= config["zeroing_epochs"]:
         return zeroing + " in every epoch"
     return (
