@@ -5,10 +5,10 @@ DIR gets the GENEA layout (trn/ and val/, each with wav/, tsv/ and bvh/) filled
 with symbolic links to the corpora's files, so nothing is copied: the first
 corpus's clips keep their names, those of each later one are prefixed with
 its folder's name (corpus folder `v7`: `v7_trn_synth_0000`), so the names say
-where a clip came from and no two collide. DIR/corpus.json holds
-each corpus's own corpus.json under `parts`, with the totals over all of them,
-the real recordings any of them speaks and the clip list under the new names, which the model card describes part by
-part (`recell_train.card`).
+where a clip came from and no two collide. DIR/corpus.json holds each
+corpus's own corpus.json under `parts`, with the totals over all of them, the
+real recordings any of them speaks and the clip list under the new names,
+which the model card describes part by part (`recell_train.card`).
 """
 
 from __future__ import annotations
@@ -19,8 +19,7 @@ import os
 import sys
 from pathlib import Path
 
-SPLITS = ("trn", "val")
-KINDS = {"wav": ".wav", "tsv": ".tsv", "bvh": ".bvh"}
+from recell_train.synth.writer import KINDS, SPLITS
 
 
 class MixError(ValueError):
@@ -51,18 +50,14 @@ def read_corpus(folder: Path) -> dict:
         raise MixError(f"{path}: {error}") from error
 
 
-def link_clips(folder: Path, out: Path, tag: str) -> int:
-    """Links every clip file of `folder` into `out` under its tagged name; returns the number of links."""
-    links = 0
+def link_clips(folder: Path, out: Path, tag: str) -> None:
+    """Links every clip file of `folder` into `out` under its tagged name."""
     for split in SPLITS:
-        for kind, suffix in KINDS.items():
-            source_dir = folder / split / kind
+        for kind in KINDS:
             target_dir = out / split / kind
             target_dir.mkdir(parents=True, exist_ok=True)
-            for source in sorted(source_dir.glob(f"*{suffix}")):
+            for source in sorted((folder / split / kind).glob(f"*.{kind}")):
                 (target_dir / f"{tag}{source.name}").symlink_to(source.resolve())
-                links += 1
-    return links
 
 
 def mix(corpora: list[Path], out: Path) -> dict:

@@ -18,7 +18,7 @@ from recell_train import recell
 
 from .corpus import ClipPlan
 from .real import DEFAULT_REAL_SPEECH, training_recordings
-from .writer import init_worker, write_clip
+from .writer import KINDS, SPLITS, init_worker, write_clip
 
 DEFAULT_SKELETON = recell.PROJECT_ROOT.parent / "shared" / "reference" / "genea2022-skeleton.json"
 
@@ -118,8 +118,8 @@ def main(argv: list[str] | None = None) -> None:
     val = max(1, round(clips * args.val_fraction)) if args.val_fraction > 0 else 0
     jobs = [(args.out, "trn", f"trn_synth_{i:04d}", args.seed, i) for i in range(clips - val)]
     jobs += [(args.out, "val", f"val_synth_{i:04d}", args.seed, i) for i in range(val)]
-    for split in ("trn", "val") if val else ("trn",):
-        for kind in ("wav", "tsv", "bvh"):
+    for split in SPLITS if val else SPLITS[:1]:
+        for kind in KINDS:
             (args.out / split / kind).mkdir(parents=True, exist_ok=True)
     recell.binary()  # fail before any work if the binary is missing
 

@@ -16,6 +16,10 @@ from .motion import Skeleton
 from .real import RealSpeech
 from .tts import Synthesizer
 
+# The GENEA layout a corpus is written in: split folders, each with a folder per kind of clip file.
+SPLITS = ("trn", "val")
+KINDS = ("wav", "tsv", "bvh")
+
 _worker: dict = {}
 
 
