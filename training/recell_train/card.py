@@ -3,7 +3,7 @@ bundle's MODEL_CARD.md from what the bundle and its corpus record (bundle.json, 
 speech-metrics.json from recell_train.evaluate --data and --speech, voices-metrics.json where it was evaluated
 on the set of recell_train.voices too, corpus.json from the generator),
 with the latency table of recell_train.latency when one is given, and copy the run's loss curves
-beside it."""
+beside it. --only-latency and --only-real-voices rewrite one section of an existing card instead."""
 
 from __future__ import annotations
 
@@ -227,6 +227,7 @@ def selection_line(provenance: dict) -> str:
     )
 
 
+REAL_VOICES_HEADING = "### Real voices\n"
 LOOKAHEAD_HEADING = "## Lookahead and latency\n"
 LIMITS_HEADING = "## Limits\n"
 
@@ -251,15 +252,27 @@ def lookahead_section(timing: dict, latency_table: Path | None) -> str:
     return text
 
 
+def rewrite_section(bundle: Path, heading: str, next_heading: str, section: str) -> Path:
+    """Replaces what stands between `heading` and `next_heading` in the bundle's card, and nothing else."""
+    path = bundle / "MODEL_CARD.md"
+    card = path.read_text()
+    start, end = card.index(heading) + len(heading), card.index(next_heading)
+    path.write_text(card[:start] + section + "\n\n" + card[end:])
+    return path
+
+
 def update_lookahead(bundle: Path, latency_table: Path) -> Path:
     """Rewrites only the *Lookahead and latency* section of the bundle's card, with a new table: for a bundle
     whose corpus and run are no longer at hand when other bundles are added beside it."""
-    path = bundle / "MODEL_CARD.md"
-    card = path.read_text()
-    start, end = card.index(LOOKAHEAD_HEADING) + len(LOOKAHEAD_HEADING), card.index(LIMITS_HEADING)
     section = lookahead_section(recell.bundle_timing(bundle), latency_table)
-    path.write_text(card[:start] + section + "\n\n" + card[end:])
-    return path
+    return rewrite_section(bundle, LOOKAHEAD_HEADING, LIMITS_HEADING, section)
+
+
+def update_real_voices(bundle: Path, corpus_dir: Path) -> Path:
+    """Rewrites only the *Real voices* section of the bundle's card, from its speech evaluations: for a
+    bundle evaluated again on real recordings after its run is gone."""
+    corpus = json.loads((corpus_dir / "corpus.json").read_text())
+    return rewrite_section(bundle, REAL_VOICES_HEADING, LOOKAHEAD_HEADING, speech_section(bundle, corpus))
 
 
 def write_card(bundle: Path, corpus_dir: Path, run: Path | None, latency_table: Path | None = None) -> Path:
@@ -331,8 +344,7 @@ motion follows its own speech.
 
 {quality_remark(metrics)}
 
-### Real voices
-{speech_section(bundle, corpus)}
+{REAL_VOICES_HEADING}{speech_section(bundle, corpus)}
 
 {LOOKAHEAD_HEADING}{lookahead_section(timing, latency_table)}
 
@@ -353,10 +365,16 @@ def main(argv: list[str] | None = None) -> None:
     parser.add_argument("--corpus", type=Path, help="the synthetic corpus (its corpus.json)")
     parser.add_argument("--run", type=Path, help="the training run, for its loss curves")
     parser.add_argument("--latency-table", type=Path, help="the table of python -m recell_train.latency")
-    parser.add_argument(
+    only = parser.add_mutually_exclusive_group()
+    only.add_argument(
         "--only-latency",
         action="store_true",
         help="rewrite only the card's *Lookahead and latency* section with --latency-table (no corpus needed)",
+    )
+    only.add_argument(
+        "--only-real-voices",
+        action="store_true",
+        help="rewrite only the card's *Real voices* section from the bundle's speech evaluations (needs --corpus)",
     )
     args = parser.parse_args(argv)
     if args.only_latency:
@@ -364,7 +382,9 @@ def main(argv: list[str] | None = None) -> None:
             parser.error("--only-latency needs --latency-table")
         print(update_lookahead(args.bundle, args.latency_table))
     elif args.corpus is None:
-        parser.error("--corpus is needed to write a whole card (or give --only-latency)")
+        parser.error("--corpus is needed to write a whole card or its real voices (or give --only-latency)")
+    elif args.only_real_voices:
+        print(update_real_voices(args.bundle, args.corpus))
     else:
         print(write_card(args.bundle, args.corpus, args.run, args.latency_table))
 

@@ -165,11 +165,18 @@ def bridged(voiced: np.ndarray) -> np.ndarray:
     return binary_opening(binary_closing(voiced, np.ones(int(0.5 * FPS))), np.ones(int(0.2 * FPS)))
 
 
+# How far above its noise floor (10th-percentile level) a recording counts as talking. A room
+# recording's speech sits only 13-19 dB above its floor (speech-real's monologues), so soft syllables
+# lie within 10 dB of it: at 10 dB the detector found 18-47 % of the frames of their MFA words, at
+# 3 dB 90-99 % (tests/test_evaluate.py; training/README.md, "Where a recording talks").
+TALKING_ABOVE_FLOOR_DB = 3.0
+
+
 def talking(level: np.ndarray) -> np.ndarray:
     """(frames,) True where someone speaks, from the loudness envelope alone: within 30 dB of the
-    recording's loud level and 10 dB above its noise floor."""
+    recording's loud level and TALKING_ABOVE_FLOOR_DB above its noise floor."""
     envelope = np.convolve(level, np.ones(5) / 5, mode="same")
-    return bridged(envelope > speech_threshold(envelope, 10.0, 30.0))
+    return bridged(envelope > speech_threshold(envelope, TALKING_ABOVE_FLOOR_DB, 30.0))
 
 
 def in_words(features: np.ndarray, text_columns: list[int]) -> np.ndarray:

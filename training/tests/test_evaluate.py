@@ -1,15 +1,18 @@
 """The motion metrics of `recell_train.evaluate` on motion whose answer is known:
 coupling of hand speed to the loudness envelope, frozen stretches, and the
-talking detector on a real recording against its word transcript."""
+talking detector on real recordings against their word transcripts."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import soundfile
 from conftest import ROOT, frames_in_words
 
 from recell_train.evaluate import FPS, coupling, frozen_seconds, talking
 from recell_train.synth.corpus import level_db
+from recell_train.synth.real import DEFAULT_REAL_SPEECH
+from recell_train.voices import MONOLOGUES
 
 SPEECH = ROOT / "tests" / "data" / "speech"
 WRISTS = [0, 1]
@@ -68,10 +71,21 @@ def test_a_still_figure_while_talking_is_frozen_for_exactly_that_long():
     assert frozen_seconds(wrists_moving_with(speed), WRISTS, np.zeros(frames, bool)) == 0.0
 
 
-def test_talking_is_found_where_the_transcript_has_words(tmp_path):
-    samples, rate = soundfile.read(SPEECH / "mary.wav")
-    in_words = frames_in_words(SPEECH / "mary.wav", SPEECH / "mary.TextGrid", tmp_path)
-    detected = talking(level_db(samples, rate, len(in_words)))
-    assert detected[in_words].mean() > 0.9, "words are found as talking"
+def assert_talking_found_in_words(wav, transcript, scratch, least_found: float, least_near: float) -> None:
+    samples, rate = soundfile.read(wav, always_2d=True)
+    in_words = frames_in_words(wav, transcript, scratch)
+    detected = talking(level_db(samples.mean(axis=1), rate, len(in_words)))
+    assert detected[in_words].mean() > least_found, f"{wav.name}: words are found as talking"
     near_words = np.convolve(in_words, np.ones(FPS), mode="same") > 0  # within half a second of a word
-    assert near_words[detected].mean() > 0.9, "talking is found near words only"
+    assert near_words[detected].mean() > least_near, f"{wav.name}: talking is found near words only"
+
+
+def test_talking_is_found_where_the_transcript_has_words(tmp_path):
+    assert_talking_found_in_words(SPEECH / "mary.wav", SPEECH / "mary.TextGrid", tmp_path, 0.9, 0.9)
+
+
+@pytest.mark.parametrize("name", MONOLOGUES)
+def test_talking_is_found_in_a_room_recording_whose_speech_is_near_its_noise_floor(name, tmp_path):
+    """speech-real's monologues: speech 13-19 dB above the room's floor, pauses of a few tenths of a second."""
+    wav = DEFAULT_REAL_SPEECH / f"{name}.wav"
+    assert_talking_found_in_words(wav, wav.with_suffix(".TextGrid"), tmp_path, 0.85, 0.85)

@@ -12,7 +12,14 @@ import jsonschema
 import pytest
 
 from recell_train import recell
-from recell_train.card import LIMITS_HEADING, LOOKAHEAD_HEADING, SPEECH_EVALUATIONS, update_lookahead
+from recell_train.card import (
+    LIMITS_HEADING,
+    LOOKAHEAD_HEADING,
+    REAL_VOICES_HEADING,
+    SPEECH_EVALUATIONS,
+    update_lookahead,
+    update_real_voices,
+)
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, parity
 from recell_train.infer import speech_features
 from recell_train.latency import table
@@ -88,3 +95,21 @@ def test_a_cards_latency_section_is_rewritten_alone(tmp_path):
     timing = recell.bundle_timing(bundle)
     assert f"leaves {timing['latency_frames']} frames ({timing['latency_ms']:.0f} ms)" in section
     assert table_file.read_text().strip() in section
+
+
+def test_a_cards_real_voices_section_is_rewritten_alone(tmp_path):
+    bundle = tmp_path / "default"
+    shutil.copytree(BUNDLES[0], bundle)
+    card = (bundle / "MODEL_CARD.md").read_text()
+    speech = json.loads((bundle / "speech-metrics.json").read_text())
+    speech["audio_only"]["wrist_speed_speaking_cm_s"] = 123.45  # as if evaluated again
+    (bundle / "speech-metrics.json").write_text(json.dumps(speech))
+    corpus = tmp_path / "corpus"
+    corpus.mkdir()
+    (corpus / "corpus.json").write_text(json.dumps({"real_recordings": []}))
+    update_real_voices(bundle, corpus)
+    updated = (bundle / "MODEL_CARD.md").read_text()
+    before, after = card.split(REAL_VOICES_HEADING)[0], card.split(LOOKAHEAD_HEADING)[1]
+    assert updated.startswith(before + REAL_VOICES_HEADING) and updated.endswith(LOOKAHEAD_HEADING + after)
+    section = updated[len(before) : -len(after)]
+    assert "| 123.45 |" in section and "which the model never heard" in section
