@@ -168,7 +168,7 @@ def bridged(voiced: np.ndarray) -> np.ndarray:
 # How far above its noise floor (10th-percentile level) a recording counts as talking. A room
 # recording's speech sits only 13-19 dB above its floor (speech-real's monologues), so soft syllables
 # lie within 10 dB of it: at 10 dB the detector found 18-47 % of the frames of their MFA words, at
-# 3 dB 90-99 % (tests/test_evaluate.py; training/README.md, "Where a recording talks").
+# 3 dB 91-99 % (tests/test_evaluate.py; training/README.md, "Where a recording talks").
 TALKING_ABOVE_FLOOR_DB = 3.0
 
 
