@@ -69,6 +69,12 @@ class TrainConfig:
     # channels hold 91 % of the variance and the 8 arm channels 4 %: the arms, which carry the gesture,
     # are then a small part of what ReCell learns (training/README.md). 0: the paper's loss alone.
     arm_loss_weight: float = 0.0
+    # Weight of a squared loss on how fast each arm moves: the length of the frame difference of one
+    # side's arm-chain channels of the decoded poses, predicted against true. It does not ask which way
+    # the arm goes: a model unsure of a stroke's direction is paid by the squared losses above for the
+    # mean of the directions, an arm that hardly moves, and by this one for moving as fast as the
+    # speech says (training/README.md, run v38). 0: the paper's loss alone.
+    speed_loss_weight: float = 0.0
     feedback_noise: float = 0.0  # std of Gaussian noise on the fed-back latent while training
     # Per sub-sequence, a constant offset on MFCC 1.. (not the level, c0), Gaussian with this std in
     # units of each coefficient's spread: a microphone's or room's colouring of the voice adds a
@@ -151,6 +157,9 @@ class Run:
         self.ae = WindowedAutoEncoder(self.codec.width, config.latent)
         channels = corpus.manifest["pose_channels"]
         self.arm_columns = [i for i, k in enumerate(self.codec.kept) if channels[k].split(".")[0] in ARM_CHAIN]
+        self.arm_sides = [
+            [i for i in self.arm_columns if channels[self.codec.kept[i]].startswith(f"b_{side}_")] for side in "lr"
+        ]
         self.recell = ReCell(
             self.feature_width,
             self.mfcc_mean.astype(np.float32),
@@ -361,13 +370,26 @@ class Run:
         return torch.stack(predictions, dim=1)
 
     def loss(self, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """On (batch, frames, latent) latents, and with `arm_loss_weight` on the arms of the poses they decode to."""
+        """On (batch, frames, latent) latents, and with `arm_loss_weight` and `speed_loss_weight` on the
+        arms of the poses they decode to."""
         value = self.squared_with_differences(predicted, target)
-        if self.config.arm_loss_weight:
-            arms = self.arm_columns
-            decoded_arms = [self.ae.decode(z)[:, :, 1, arms] for z in (predicted, target)]
-            value = value + self.config.arm_loss_weight * self.squared_with_differences(*decoded_arms)
+        config = self.config
+        if config.arm_loss_weight or config.speed_loss_weight:
+            poses = [self.ae.decode(z)[:, :, 1] for z in (predicted, target)]
+            if config.arm_loss_weight:
+                arms = [p[:, :, self.arm_columns] for p in poses]
+                value = value + config.arm_loss_weight * self.squared_with_differences(*arms)
+            if config.speed_loss_weight:
+                speeds = [self.arm_speeds(p) for p in poses]
+                value = value + config.speed_loss_weight * nn.functional.mse_loss(*speeds)
         return value
+
+    def arm_speeds(self, poses: torch.Tensor) -> torch.Tensor:
+        """(batch, frames - 1, 2): how far each arm's chain moves from frame to frame in the codec's unit
+        space, whichever way it goes, from (batch, frames, width) poses."""
+        steps = [poses[:, :, side].diff(dim=1) for side in self.arm_sides]
+        # The small constant keeps the gradient of the length finite for an arm that stands still.
+        return torch.stack([step.square().sum(dim=-1).add(1e-8).sqrt() for step in steps], dim=-1)
 
     def squared_with_differences(self, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
         """MSE of (batch, frames, width) values plus `difference_loss_weight` x the MSE of their frame differences."""

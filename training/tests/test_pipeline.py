@@ -141,6 +141,37 @@ def test_the_arm_loss_adds_the_squared_loss_of_the_decoded_arm_channels(run, tmp
         assert float(weighted.loss(target, target)) == 0.0
 
 
+def test_the_speed_loss_asks_how_fast_each_arm_moves_not_which_way(run, tmp_path):
+    """`speed_loss_weight` adds its weight times the squared error of each arm's speed (the length of its
+    chain's frame difference) in the decoded poses; a step one way and the same step back are one speed."""
+    corpus = data_module.load(run / "arrays")
+    channels = corpus.manifest["pose_channels"]
+    plain = Run(tmp_path / "plain", corpus, TrainConfig())
+    weighted = Run(tmp_path / "speed", corpus, TrainConfig(speed_loss_weight=2.0))
+    weighted.ae.load_state_dict(Trained.load(run / "weights.pt").ae.state_dict())
+    left, right = weighted.arm_sides
+    assert sorted(left + right) == sorted(weighted.arm_columns)
+    for side, columns in zip("lr", (left, right), strict=True):
+        assert columns and all(channels[weighted.codec.kept[i]].startswith(f"b_{side}_") for i in columns)
+    rest = torch.rand(1, 1, weighted.codec.width)
+    step = torch.zeros(weighted.codec.width)
+    step[left] = torch.randn(len(left))
+    there, back = (torch.cat([rest, rest + sign * step], dim=1) for sign in (1, -1))
+    speeds = weighted.arm_speeds(there)
+    assert torch.equal(speeds, weighted.arm_speeds(back))
+    assert torch.isclose(speeds[0, 0, 0], step[left].norm(), rtol=1e-5)
+    assert float(speeds[0, 0, 1]) < 1e-3  # the right arm stood still
+    _, latents, _, _ = weighted.sequences("trn")
+    target = torch.stack([z[:10] for z in latents[:4]])
+    predicted = target + 0.05 * torch.randn_like(target)
+    with torch.no_grad():
+        decoded = [weighted.arm_speeds(weighted.ae.decode(z)[:, :, 1]) for z in (predicted, target)]
+        added = weighted.loss(predicted, target) - plain.loss(predicted, target)
+        assert float(added) > 0
+        assert torch.isclose(added, 2.0 * torch.nn.functional.mse_loss(*decoded))
+        assert float(weighted.loss(target, target)) == 0.0
+
+
 def test_recell_trained_with_the_arm_loss_leaves_the_auto_encoder_as_it_was(run, tmp_path):
     out = tmp_path / "arms"
     arms = ["arm_loss_weight=5"]
