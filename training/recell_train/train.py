@@ -73,7 +73,8 @@ class TrainConfig:
     # side's arm-chain channels of the decoded poses, predicted against true. It does not ask which way
     # the arm goes: a model unsure of a stroke's direction is paid by the squared losses above for the
     # mean of the directions, an arm that hardly moves, and by this one for moving as fast as the
-    # speech says (training/README.md, run v38). 0: the paper's loss alone.
+    # speech says. Runs v38 and v38b (training/README.md): on real voices the hands moved at 2-5 cm/s,
+    # slower than the default's 7, and stood still for seconds, while following the level better; off.
     speed_loss_weight: float = 0.0
     feedback_noise: float = 0.0  # std of Gaussian noise on the fed-back latent while training
     # Per sub-sequence, a constant offset on MFCC 1.. (not the level, c0), Gaussian with this std in
