@@ -21,7 +21,7 @@ from recell_train.evaluate import WRISTS, coupling, speeds
 from recell_train.synth.__main__ import DEFAULT_REAL_SPEECH
 from recell_train.synth.__main__ import main as synth_main
 from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, converse, level_db, make_clip
-from recell_train.synth.motion import FPS, HAND_SHAPES, Skeleton, gesture_pose, hand_shape
+from recell_train.synth.motion import FPS, HAND_SHAPES, Skeleton, animate, gesture_pose, hand_shape
 from recell_train.synth.prosody import SpokenWord, analyse, speaking_mask
 from recell_train.synth.real import RealSpeech, training_recordings, voiced_stretches
 from recell_train.synth.tts import ESPEAK_VOICES, Synthesizer, Voice
@@ -84,6 +84,7 @@ def test_generation_is_deterministic(tiny_corpus, tmp_path, tiny_corpus_maker):
         (["--speaker-dbfs", "-30", "-2"], "--speaker-dbfs MAX -2.0 would clip"),
         (["--noise-snr", "30", "10"], "--noise-snr needs MIN <= MAX"),
         (["--loudness-contour", "-1"], "--loudness-contour must be 0 dB or more, not -1.0"),
+        (["--beat-scale", "0"], "--beat-scale must be above 0, not 0.0"),
     ],
 )
 def test_bad_corpus_settings_are_named(tmp_path, flags, complaint):
@@ -139,11 +140,17 @@ def clip(request, skeleton_path, real_speech):
     return make_clip(np.random.default_rng(11), Synthesizer(), skeleton, plan, speaker(request.param, real_speech))
 
 
+def joint_positions(channels: np.ndarray, skeleton_path: Path) -> np.ndarray:
+    """The joints' positions for BVH channel values, through a scratch BVH file and `recell positions`."""
+    with tempfile.TemporaryDirectory() as scratch:
+        bvh = Path(scratch) / "clip.bvh"
+        recell.write_bvh(channels, skeleton_path, bvh)
+        return recell.joint_positions(bvh)
+
+
 @pytest.fixture(scope="module")
-def positions(clip, skeleton_path, tmp_path_factory):
-    bvh = tmp_path_factory.mktemp("clip") / "clip.bvh"
-    recell.write_bvh(clip.channels, skeleton_path, bvh)
-    return recell.joint_positions(bvh)
+def positions(clip, skeleton_path):
+    return joint_positions(clip.channels, skeleton_path)
 
 
 def joint(skeleton_path: Path, name: str) -> int:
@@ -163,10 +170,10 @@ def test_motion_is_continuous_and_feet_stay_planted(clip, positions, skeleton_pa
         assert np.ptp(path, axis=0).max() < 3.0, f"{foot} slides"
 
 
-def speaker_frames(clip, frames: int, margin: float) -> np.ndarray:
+def speaker_frames(words: list[SpokenWord], frames: int, margin: float) -> np.ndarray:
     """Frames within `margin` seconds of one of the speaker's words."""
     mask = np.zeros(frames, bool)
-    for word in clip.words:
+    for word in words:
         mask[max(0, int((word.start - margin) * FPS)) : int((word.end + margin) * FPS) + 1] = True
     return mask
 
@@ -175,8 +182,8 @@ def test_motion_is_conversational_in_magnitude(clip, positions, skeleton_path):
     """While the speaker talks the wrists move at 25-60 cm/s and are rarely still; while they
     listen or nobody talks, at most about 10 cm/s."""
     speed = speeds(positions, [joint(skeleton_path, n) for n in WRISTS])  # step t -> t + 1
-    speaking = speaker_frames(clip, len(positions), 0.0)[1:]
-    far = ~speaker_frames(clip, len(positions), 1.0)[1:]
+    speaking = speaker_frames(clip.words, len(positions), 0.0)[1:]
+    far = ~speaker_frames(clip.words, len(positions), 1.0)[1:]
     assert speaking.any() and far.any()
     assert 25.0 <= speed[speaking].mean() <= 60.0
     assert (speed[speaking].max(axis=1) > 5.0).mean() > 0.75, "the hands move in most speaking frames"
@@ -194,9 +201,7 @@ def test_ground_truth_couples_motion_to_speech(skeleton_path, real_speech):
     gains: dict[str, list[float]] = {"tts": [], "real": []}
     for kind, seed in [(kind, seed) for kind in gains for seed in range(4)]:
         clip = make_clip(np.random.default_rng([31, seed]), synth, skeleton, plan, speaker(kind, real_speech))
-        with tempfile.TemporaryDirectory() as scratch:
-            recell.write_bvh(clip.channels, skeleton_path, Path(scratch) / "clip.bvh")
-            positions = recell.joint_positions(Path(scratch) / "clip.bvh")
+        positions = joint_positions(clip.channels, skeleton_path)
         gains[kind].append(coupling(level_db(clip.audio, SAMPLE_RATE, len(positions)), positions, wrists)["gain"])
     assert np.mean(gains["tts"] + gains["real"]) >= 0.35, gains
     assert min(np.mean(gains["tts"]), np.mean(gains["real"])) >= 0.3, gains
@@ -236,11 +241,27 @@ def test_a_loudness_contour_reshapes_the_speakers_level_and_the_motion_follows_i
         change = (contoured.speaker_level_db - plain.speaker_level_db)[in_words]
         assert 3.0 < change.std() < 9.0, change.std()
         clip = make_clip(np.random.default_rng([9, seed]), synth, skeleton, plans[1])
-        with tempfile.TemporaryDirectory() as scratch:
-            recell.write_bvh(clip.channels, skeleton_path, Path(scratch) / "clip.bvh")
-            positions = recell.joint_positions(Path(scratch) / "clip.bvh")
+        positions = joint_positions(clip.channels, skeleton_path)
         gains.append(coupling(level_db(clip.audio, SAMPLE_RATE, len(positions)), positions, wrists)["gain"])
     assert np.mean(gains) >= 0.3, gains
+
+
+def test_the_beat_scale_sizes_the_strokes_and_nothing_else(skeleton_path):
+    """`beat_scale` makes the hands faster while the speaker talks, about in proportion, and leaves
+    what they do a second or more away from the speaker's words as it was."""
+    skeleton, synth = Skeleton.load(skeleton_path), Synthesizer()
+    talk = converse(np.random.default_rng(3), synth, ClipPlan(clip_seconds=(30.0, 30.0), partner_share=1.0))
+    wrists = [joint(skeleton_path, n) for n in WRISTS]
+    speaking = speaker_frames(talk.speaker_words, talk.frames, 0.0)[1:]
+    far = ~speaker_frames(talk.speaker_words, talk.frames, 1.0)[1:]
+    words, level, partner = talk.speaker_words, talk.speaker_level_db, talk.partner_words
+    moved = {}
+    for scale in (1.0, 1.3):
+        channels = animate(skeleton, talk.frames, words, level, partner, np.random.default_rng(4), scale)
+        moved[scale] = speeds(joint_positions(channels, skeleton_path), wrists)
+    ratio = moved[1.3][speaking].mean() / moved[1.0][speaking].mean()
+    assert 1.15 < ratio < 1.35, ratio
+    assert far.any() and np.allclose(moved[1.3][far], moved[1.0][far], atol=0.05)
 
 
 def test_the_partner_share_decides_which_clips_have_a_partner():

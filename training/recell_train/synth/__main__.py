@@ -85,6 +85,14 @@ def main(argv: list[str] | None = None) -> None:
         help="a slow random gain on the speaker's voice, this many dB of standard deviation, which the motion "
         "follows, so that loudness varies in ways the TTS voices' rules do not (default 0: none)",
     )
+    parser.add_argument(
+        "--beat-scale",
+        type=float,
+        default=1.0,
+        metavar="S",
+        help="the size of every beat stroke relative to the generator's own (default 1; 1.3 moves the wrists "
+        "at about 54 cm/s while the speaker talks, as natural conversational motion capture does, not 42)",
+    )
     args = parser.parse_args(argv)
     if not args.skeleton.is_file():
         sys.exit(f"error: no skeleton at {args.skeleton} (give --skeleton)")
@@ -103,6 +111,8 @@ def main(argv: list[str] | None = None) -> None:
             sys.exit(f"error: {flag} needs MIN <= MAX, not {low} {high}")
     if args.loudness_contour < 0:
         sys.exit(f"error: --loudness-contour must be 0 dB or more, not {args.loudness_contour}")
+    if args.beat_scale <= 0:
+        sys.exit(f"error: --beat-scale must be above 0, not {args.beat_scale}")
     if args.speaker_dbfs[1] > -3:
         sys.exit(f"error: --speaker-dbfs MAX {args.speaker_dbfs[1]} would clip: at most -3 dBFS")
     real_recordings = []
@@ -133,6 +143,7 @@ def main(argv: list[str] | None = None) -> None:
         real_share=args.real_share,
         real_speech=args.real_speech,
         loudness_contour_db=args.loudness_contour,
+        beat_scale=args.beat_scale,
     )
     started = time.time()
     context = multiprocessing.get_context("spawn")
@@ -148,6 +159,7 @@ def main(argv: list[str] | None = None) -> None:
         "reverb_share": args.reverb_share,
         "partner_share": args.partner_share,
         "loudness_contour_db": args.loudness_contour,
+        "beat_scale": args.beat_scale,
         "clips": len(records),
         "hours": round(sum(r["seconds"] for r in records) / 3600, 3),
         "speaker_speech_hours": round(sum(r["speaker_speech_seconds"] for r in records) / 3600, 3),

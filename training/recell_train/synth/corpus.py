@@ -55,6 +55,7 @@ class ClipPlan:
     real_share: float = 0.0  # share of training clips whose speaker is a real recording from real_speech
     real_speech: Path | None = None  # a folder of WAV files (those with a TextGrid beside them are left out)
     loudness_contour_db: float = 0.0  # std of a slow random gain on the speaker's track, which the motion follows
+    beat_scale: float = 1.0  # the size of the beat strokes, relative to the generator's own
 
 
 @dataclass
@@ -163,7 +164,9 @@ def make_clip(
 ) -> Clip:
     """A clip whose speaker is a TTS voice, or with `real`, real recordings (and then no transcript)."""
     talk = converse(rng, synth, plan, real)
-    channels = animate(skeleton, talk.frames, talk.speaker_words, talk.speaker_level_db, talk.partner_words, rng)
+    channels = animate(
+        skeleton, talk.frames, talk.speaker_words, talk.speaker_level_db, talk.partner_words, rng, plan.beat_scale
+    )
     return Clip(talk.audio, talk.speaker_words, channels, talk.info, transcribed=real is None)
 
 

@@ -198,11 +198,14 @@ class Unit:
 
 
 class Animator:
-    def __init__(self, skeleton: Skeleton, frames: int, rng: np.random.Generator, style: Style) -> None:
+    def __init__(
+        self, skeleton: Skeleton, frames: int, rng: np.random.Generator, style: Style, beat_scale: float = 1.0
+    ) -> None:
         self.skeleton = skeleton
         self.frames = frames
         self.rng = rng
         self.style = style
+        self.beat_scale = beat_scale
         self.times = np.arange(frames) / FPS
         self.angles = np.repeat(skeleton.rest[None], frames, axis=0)  # (frames, joints, 3)
         self.j = skeleton.index
@@ -315,7 +318,7 @@ class Animator:
                 knots.add(hold_until + 1.2 * transition_seconds(gesture, relaxed), relaxed)
             for peak in phrase.peaks:
                 # Each beat lands a little differently; its fastest moment is on the syllable.
-                strength = self.style.amplitude * (0.5 + 0.8 * peak.strength)
+                strength = self.beat_scale * self.style.amplitude * (0.5 + 0.8 * peak.strength)
                 direction = STROKE + self.rng.normal(0.0, [1.5, 1.5, 2.0, 3.0, 2.0])
                 stroke = pulse(self.times, peak.frame / FPS - 0.1, 0.18, 0.3)
                 beats += strength * stroke[:, None] * direction[None]
@@ -360,13 +363,15 @@ def animate(
     level_db: np.ndarray,
     partner_words: list[SpokenWord],
     rng: np.random.Generator,
+    beat_scale: float = 1.0,
 ) -> np.ndarray:
     """BVH channel values (frames, 6 x joints) for a clip of `frames` frames.
 
-    `level_db` holds the loudness of the speaker's own track per frame, in dB.
+    `level_db` holds the loudness of the speaker's own track per frame, in dB; `beat_scale` sizes every
+    beat stroke (1: the generator's own strokes).
     """
     style = Style.draw(rng)
-    animator = Animator(skeleton, frames, rng, style)
+    animator = Animator(skeleton, frames, rng, style, beat_scale)
     phrases = analyse(speaker_words, level_db)
     animator.rest_pose()
     animator.breathing()
