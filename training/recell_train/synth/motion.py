@@ -199,7 +199,7 @@ class Unit:
 
 class Animator:
     def __init__(
-        self, skeleton: Skeleton, frames: int, rng: np.random.Generator, style: Style, beat_scale: float = 1.0
+        self, skeleton: Skeleton, frames: int, rng: np.random.Generator, style: Style, beat_scale: float
     ) -> None:
         self.skeleton = skeleton
         self.frames = frames
