@@ -13,7 +13,10 @@ perfectly.
 `model`: a bundle's reference model on held-out clips of a corpus: running
 freely (its own latents fed back) against teacher forcing (the ground
 truth's latents fed back), speech against silence at the input, and the
-variance of each kept pose channel against the ground truth's.
+variance of each kept pose channel against the ground truth's. Beside the
+ground truth's wrist speed stands that of its own latents decoded by the
+model's output path (decoder, overlap averaging, smoothing): the most the
+model can move through its auto-encoder.
 
 `bands`: where a bundle's reference model loses the arms' motion. The angular
 velocity of the arm and forearm joints on held-out clips is split into
@@ -113,10 +116,15 @@ def teacher_forced(trained: Trained, features: np.ndarray, truth: torch.Tensor) 
     windows = torch.stack([encoded[t : t + recell.window] for t in range(steps)])
     centres = recell.window_centre(windows)
     previous = torch.cat([torch.zeros(1, truth.shape[1]), truth[:-1]])
-    latents = trained.recell.step(centres, previous)
+    return decoded_poses(trained, trained.recell.step(centres, previous))
+
+
+@torch.no_grad()
+def decoded_poses(trained: Trained, latents: torch.Tensor) -> np.ndarray:
+    """Poses of (frames, latent) latents by the model's own output path: the decoder's windows
+    averaged where they overlap, then the bundle's smoothing."""
     unit = overlap_average(trained.ae.decode(latents).numpy())
-    smoothed = trained.smoothing.apply(unit)
-    return trained.codec.decode(smoothed)
+    return trained.codec.decode(trained.smoothing.apply(unit))
 
 
 def study_model(bundle: Path, genea: Path, limit: int) -> dict:
@@ -150,6 +158,7 @@ def study_model(bundle: Path, genea: Path, limit: int) -> dict:
             speeds_row.append(
                 {
                     "ground_truth": wrist_speed(clip.pose),
+                    "auto_encoded": wrist_speed(decoded_poses(trained, truth_latents)),
                     "free_running": wrist_speed(free.poses),
                     "teacher_forced": wrist_speed(forced),
                     "audio_only": wrist_speed(generate(trained, audio_only).poses),

@@ -19,7 +19,7 @@ from recell_train import data as data_module
 from recell_train import recell
 from recell_train.card import reading_line
 from recell_train.data import DataError
-from recell_train.diagnose import ARM_JOINTS, BANDS_HZ, study_bands
+from recell_train.diagnose import ARM_JOINTS, BANDS_HZ, decoded_poses, study_bands, study_model
 from recell_train.epochs import main as epochs_main
 from recell_train.evaluate import evaluate_speech
 from recell_train.evaluate import main as evaluate_main
@@ -56,6 +56,24 @@ def test_bands_scores_the_model_and_the_linear_baseline_in_every_band(run, bundl
     for row in rows:
         assert row["model_power_ratio"] >= 0 and np.isfinite(row["model_power_ratio"])
         assert row["model_explained"] <= 1 and row["linear_explained"] <= 1
+
+
+def test_a_constant_latent_decodes_to_a_standing_pose(bundle):
+    """Away from the ends, where fewer windows overlap and the smoothing reaches past them."""
+    trained = Trained.load(bundle / "weights.pt")
+    latent_width = trained.ae.encoder[-2].out_features
+    poses = decoded_poses(trained, torch.full((40, latent_width), 0.3))
+    assert len(poses) == 40 + 2  # a latent per three frames, one step apart
+    inner = poses[8:-8]
+    np.testing.assert_allclose(inner, np.broadcast_to(inner[0], inner.shape), atol=1e-4)
+
+
+def test_the_model_study_reports_every_speed_beside_the_auto_encoded_truth(tiny_corpus, bundle):
+    result = study_model(bundle, tiny_corpus, limit=1)
+    speeds = result["wrist_speed_cm_s"]
+    assert set(speeds) == {"ground_truth", "auto_encoded", "free_running", "teacher_forced", "audio_only", "silence"}
+    assert all(np.isfinite(value) and value >= 0 for value in speeds.values())
+    assert speeds["ground_truth"] > 0
 
 
 def test_training_logs_every_epoch_and_plots(run):
