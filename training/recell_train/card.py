@@ -221,7 +221,7 @@ def selection_line(provenance: dict) -> str:
         )
     return autoencoder + (
         f"The ReCell weights are those of epoch {selected['epoch']}, kept by the free-running check after every "
-        f"epoch (held-out clips run freely from a zero start: the lowest latent MSE among epochs whose poses "
+        f"epoch (held-out clips run freely from a zero start: the lowest latent MSE among epochs whose arms "
         f"move at least {provenance['config']['selection_motion_ratio']} as much as the ground truth's; this one: "
         f"MSE {selected['free_mse']:.4f}, motion ratio {selected['motion_ratio']:.2f})."
     )

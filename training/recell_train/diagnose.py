@@ -47,7 +47,7 @@ from recell_train import data as data_module
 from recell_train import recell
 from recell_train.evaluate import WRISTS, coupling, joint_indices, speeds
 from recell_train.infer import speech_features, write_bvh
-from recell_train.reference import Trained, generate, overlap_average
+from recell_train.reference import Trained, generate
 from recell_train.synth.__main__ import DEFAULT_SKELETON
 from recell_train.synth.corpus import SAMPLE_RATE, ClipPlan, Conversation, converse, level_db
 from recell_train.synth.motion import FPS, Skeleton, animate
@@ -116,15 +116,7 @@ def teacher_forced(trained: Trained, features: np.ndarray, truth: torch.Tensor) 
     windows = torch.stack([encoded[t : t + recell.window] for t in range(steps)])
     centres = recell.window_centre(windows)
     previous = torch.cat([torch.zeros(1, truth.shape[1]), truth[:-1]])
-    return decoded_poses(trained, trained.recell.step(centres, previous))
-
-
-@torch.no_grad()
-def decoded_poses(trained: Trained, latents: torch.Tensor) -> np.ndarray:
-    """Poses of (frames, latent) latents by the model's own output path: the decoder's windows
-    averaged where they overlap, then the bundle's smoothing."""
-    unit = overlap_average(trained.ae.decode(latents).numpy())
-    return trained.codec.decode(trained.smoothing.apply(unit))
+    return trained.output(trained.recell.step(centres, previous))[1]
 
 
 def study_model(bundle: Path, genea: Path, limit: int) -> dict:
@@ -158,7 +150,7 @@ def study_model(bundle: Path, genea: Path, limit: int) -> dict:
             speeds_row.append(
                 {
                     "ground_truth": wrist_speed(clip.pose),
-                    "auto_encoded": wrist_speed(decoded_poses(trained, truth_latents)),
+                    "auto_encoded": wrist_speed(trained.output(truth_latents)[1]),
                     "free_running": wrist_speed(free.poses),
                     "teacher_forced": wrist_speed(forced),
                     "audio_only": wrist_speed(generate(trained, audio_only).poses),

@@ -39,9 +39,9 @@ from torch import nn
 from torch.nn import functional
 
 from recell_train.data import DataError
-from recell_train.models import ReCell
+from recell_train.models import ReCell, overlap_average
 from recell_train.recell import RecellError
-from recell_train.reference import Trained, overlap_average
+from recell_train.reference import Trained
 from recell_train.train import epoch_weights_path, saved_epochs
 
 BUNDLE_FORMAT_VERSION = 1

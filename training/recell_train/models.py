@@ -1,4 +1,5 @@
-"""The two networks: the windowed auto-encoder (paper §3.3) and ReCell
+"""The two networks: the windowed auto-encoder (paper §3.3), with the
+averaging of its overlapping three-frame decodings into poses, and ReCell
 (paper §3.2, §3.4, as ../shared/reference/reference-notes.md reads them).
 
 ReCell's encoder is a bidirectional GRU over a window of `past` frames, the
@@ -13,6 +14,7 @@ server's step graph takes. Fewer future frames, less latency (issue 18).
 
 from __future__ import annotations
 
+import numpy as np
 import torch
 from torch import nn
 
@@ -40,6 +42,17 @@ class WindowedAutoEncoder(nn.Module):
 
     def forward(self, poses: torch.Tensor) -> torch.Tensor:
         return self.decode(self.encode(poses))
+
+
+def overlap_average(decoded: np.ndarray) -> np.ndarray:
+    """(N - 2, 3, width) decodings -> (N, width): the mean of those covering each frame."""
+    frames = len(decoded) + 2
+    total = np.zeros((frames, decoded.shape[2]), np.float64)
+    count = np.zeros((frames, 1))
+    for offset in range(3):
+        total[offset : offset + len(decoded)] += decoded[:, offset]
+        count[offset : offset + len(decoded)] += 1
+    return (total / count).astype(np.float32)
 
 
 class FrameEncoder(nn.Module):

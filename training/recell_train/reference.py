@@ -24,7 +24,7 @@ import torch
 from scipy.signal import savgol_coeffs
 
 from recell_train.data import DataError, PoseCodec
-from recell_train.models import ReCell, WindowedAutoEncoder
+from recell_train.models import ReCell, WindowedAutoEncoder, overlap_average
 from recell_train.train import WEIGHTS_FORMAT, recell_settings
 
 
@@ -60,6 +60,13 @@ class Trained:
         ae.eval()
         recell.eval()
         return cls(ae, recell, codec, weights)
+
+    def output(self, latents: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
+        """Steps 3-5 below for (N - 2, latent) latents: the (N, kept) overlap-averaged unit poses before
+        smoothing, and the (N, pose features) final poses."""
+        with torch.no_grad():
+            unit = overlap_average(self.ae.decode(latents).numpy())
+        return unit, self.codec.decode(self.smoothing.apply(unit))
 
     @property
     def smoothing(self) -> Smoothing:
@@ -97,17 +104,6 @@ class Smoothing:
         return smoothed.astype(np.float32)
 
 
-def overlap_average(decoded: np.ndarray) -> np.ndarray:
-    """(N - 2, 3, width) decodings -> (N, width): the mean of those covering each frame."""
-    frames = len(decoded) + 2
-    total = np.zeros((frames, decoded.shape[2]), np.float64)
-    count = np.zeros((frames, 1))
-    for offset in range(3):
-        total[offset : offset + len(decoded)] += decoded[:, offset]
-        count[offset : offset + len(decoded)] += 1
-    return (total / count).astype(np.float32)
-
-
 @torch.no_grad()
 def generate(trained: Trained, features: np.ndarray) -> Generation:
     if len(features) < 3:
@@ -122,6 +118,5 @@ def generate(trained: Trained, features: np.ndarray) -> Generation:
         previous = trained.recell.step(centre, previous)
         latents.append(previous[0])
     latents = torch.stack(latents)
-    unit = overlap_average(trained.ae.decode(latents).numpy())
-    smoothed = trained.smoothing.apply(unit)
-    return Generation(features, latents.numpy(), unit, trained.codec.decode(smoothed))
+    unit, poses = trained.output(latents)
+    return Generation(features, latents.numpy(), unit, poses)

@@ -30,7 +30,7 @@ from tqdm import tqdm
 from recell_train import data as data_module
 from recell_train import loss_plot
 from recell_train.data import Corpus, DataError, PoseCodec
-from recell_train.models import FUTURE, PAST, ReCell, WindowedAutoEncoder
+from recell_train.models import FUTURE, PAST, ReCell, WindowedAutoEncoder, overlap_average
 from recell_train.recell import RecellError
 
 WEIGHTS_FORMAT = "recell.weights.v1"
@@ -97,7 +97,7 @@ class TrainConfig:
     learning_rate: float = 1e-3
     threads: int = 2
     selection_frames: int = 300  # frames of each held-out clip run freely after every epoch
-    selection_motion_ratio: float = 0.7  # the kept epoch moves at least this much of the ground truth
+    selection_motion_ratio: float = 0.7  # the kept epoch's arms move at least this much of the ground truth's
 
     def __post_init__(self) -> None:
         for name in ("past_frames", "future_frames"):
@@ -445,8 +445,8 @@ class Run:
     @torch.no_grad()
     def free_running_check(self, features, latents) -> dict | None:
         """The held-out clips run freely from a zero start for `selection_frames` frames: the
-        latent MSE against the ground truth, and how much the decoded poses move (mean absolute
-        frame difference) relative to the ground truth's decoded latents."""
+        latent MSE against the ground truth, and how much the arms of the decoded poses move
+        (`arm_motion`) relative to those of the ground truth's decoded latents."""
         frames = self.config.selection_frames
         chosen = [i for i, z in enumerate(latents) if len(z) >= frames]
         if not chosen:
@@ -457,12 +457,12 @@ class Run:
         target = torch.stack([latents[i][:frames] for i in chosen])
         predicted = self.rollout(x, target, torch.zeros(len(chosen), self.config.latent), training=False)
 
-        def motion(z: torch.Tensor) -> torch.Tensor:
-            return self.ae.decode(z)[:, :, 1].diff(dim=1).abs().mean()
+        def motion(z: torch.Tensor) -> float:
+            return arm_motion(self.ae.decode(z).numpy(), self.arm_columns or list(range(self.codec.width)))
 
         return {
             "free_mse": float(nn.functional.mse_loss(predicted, target)),
-            "motion_ratio": float(motion(predicted) / motion(target)),
+            "motion_ratio": motion(predicted) / motion(target),
         }
 
     def save_epoch_weights(self) -> None:
@@ -515,6 +515,16 @@ class Run:
         path = self.out / "weights.pt"
         torch.save(weights, path)
         return path
+
+
+def arm_motion(decoded: np.ndarray, columns: list[int]) -> float:
+    """How much the arms move in (clips, steps, 3, width) decodings: the mean absolute frame-to-frame
+    change of `columns` once each clip's decodings are overlap-averaged, as the output is. Read before
+    the averaging, the decodings' disagreement from step to step (which it cancels) would count as
+    motion: it made the model's poses "move" twice as much as the truth's while its wrists moved
+    half as fast (training/README.md, run v42x)."""
+    averaged = np.stack([overlap_average(clip) for clip in decoded])[:, :, columns]
+    return float(np.abs(np.diff(averaged, axis=1)).mean())
 
 
 def epoch_weights_path(run: Path, epoch: int) -> Path:

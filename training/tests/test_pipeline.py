@@ -19,14 +19,22 @@ from recell_train import data as data_module
 from recell_train import recell
 from recell_train.card import reading_line
 from recell_train.data import DataError
-from recell_train.diagnose import ARM_JOINTS, BANDS_HZ, decoded_poses, study_bands, study_model
+from recell_train.diagnose import ARM_JOINTS, BANDS_HZ, study_bands, study_model
 from recell_train.epochs import main as epochs_main
 from recell_train.evaluate import evaluate_speech
 from recell_train.evaluate import main as evaluate_main
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
 from recell_train.infer import main as infer_main
 from recell_train.reference import Trained, generate
-from recell_train.train import ARM_CHAIN, Run, TrainConfig, add_transcript_flag, epoch_weights_path, model_input
+from recell_train.train import (
+    ARM_CHAIN,
+    Run,
+    TrainConfig,
+    add_transcript_flag,
+    arm_motion,
+    epoch_weights_path,
+    model_input,
+)
 from recell_train.train import main as train_main
 
 TINY = ["ae_epochs=1", "recell_epochs=2", "zeroing_epochs=1", "recell_batch=32", "sequences_per_epoch=256"]
@@ -62,7 +70,7 @@ def test_a_constant_latent_decodes_to_a_standing_pose(bundle):
     """Away from the ends, where fewer windows overlap and the smoothing reaches past them."""
     trained = Trained.load(bundle / "weights.pt")
     latent_width = trained.ae.encoder[-2].out_features
-    poses = decoded_poses(trained, torch.full((40, latent_width), 0.3))
+    _, poses = trained.output(torch.full((40, latent_width), 0.3))
     assert len(poses) == 40 + 2  # a latent per three frames, one step apart
     inner = poses[8:-8]
     np.testing.assert_allclose(inner, np.broadcast_to(inner[0], inner.shape), atol=1e-4)
@@ -82,6 +90,18 @@ def test_training_logs_every_epoch_and_plots(run):
     assert all(np.isfinite(r["train_loss"]) and np.isfinite(r["val_loss"]) for r in records)
     assert (run / "loss.png").stat().st_size > 0
     assert json.loads((run / "config.json").read_text())["recell_epochs"] == 2
+
+
+def test_arm_motion_counts_what_the_output_moves_on_the_arm_columns_only():
+    steps, arm, other = 300, [0], [1]
+    frames = np.arange(steps + 2) * 0.01  # a ramp of 0.01 a frame on the arm column
+    windows = np.stack([frames[k : k + 3] for k in range(steps)])[:, :, None].repeat(2, axis=2)
+    # The other column's decodings disagree by +-0.1 from step to step; each frame's three still average to 0.5.
+    sign = (-1.0) ** np.arange(steps)[:, None]
+    windows[:, :, 1] = 0.5 + 0.1 * sign * np.array([1.0, 2.0, 1.0])
+    assert arm_motion(windows[None], arm) == pytest.approx(0.01, rel=1e-4)
+    assert np.abs(np.diff(windows[:, 1, 1])).mean() == pytest.approx(0.4)  # what a step's middle pose shows
+    assert arm_motion(windows[None], other) < 0.01  # the ends only, where fewer decodings overlap
 
 
 def test_training_keeps_the_epoch_the_free_running_check_chose(run):
