@@ -62,7 +62,7 @@ class Trained:
         return cls(ae, recell, codec, weights)
 
     def output(self, latents: torch.Tensor) -> tuple[np.ndarray, np.ndarray]:
-        """Steps 3-5 below for (N - 2, latent) latents: the (N, kept) overlap-averaged unit poses before
+        """Steps 3-5 of the pipeline above for (N - 2, latent) latents: the (N, kept) overlap-averaged unit poses before
         smoothing, and the (N, pose features) final poses."""
         with torch.no_grad():
             unit = overlap_average(self.ae.decode(latents).numpy())
