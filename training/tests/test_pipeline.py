@@ -69,7 +69,7 @@ def test_bands_scores_the_model_and_the_linear_baseline_in_every_band(run, bundl
 def test_a_constant_latent_decodes_to_a_standing_pose(bundle):
     """Away from the ends, where fewer windows overlap and the smoothing reaches past them."""
     trained = Trained.load(bundle / "weights.pt")
-    latent_width = trained.ae.encoder[-2].out_features
+    latent_width = trained.weights["config"]["latent"]
     _, poses = trained.output(torch.full((40, latent_width), 0.3))
     assert len(poses) == 40 + 2  # a latent per three frames, one step apart
     inner = poses[8:-8]
