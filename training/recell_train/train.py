@@ -76,6 +76,13 @@ class TrainConfig:
     # speech says. Runs v38 and v38b (training/README.md): on real voices the hands moved at 2-5 cm/s,
     # slower than the default's 7, and stood still for seconds, while following the level better; off.
     speed_loss_weight: float = 0.0
+    # Weight of a loss on how the arms' speeds are spread over a batch, whichever frames they fall on:
+    # the mean squared difference of the sorted arm speeds (as above) of the predicted and the true
+    # poses, the squared 1-D Wasserstein distance between the two samples. It asks the arms to move
+    # fast as often as the truth's, not on which frame: the held-out wrist speed stayed at 52-66 % of the
+    # truth's in every run with the squared losses alone, which pay a model unsure of a stroke's timing
+    # for the slow average of its outcomes (training/README.md).
+    speed_distribution_loss_weight: float = 0.0
     feedback_noise: float = 0.0  # std of Gaussian noise on the fed-back latent while training
     # Per sub-sequence, a constant offset on MFCC 1.. (not the level, c0), Gaussian with this std in
     # units of each coefficient's spread: a microphone's or room's colouring of the voice adds a
@@ -371,18 +378,21 @@ class Run:
         return torch.stack(predictions, dim=1)
 
     def loss(self, predicted: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        """On (batch, frames, latent) latents, and with `arm_loss_weight` and `speed_loss_weight` on the
-        arms of the poses they decode to."""
+        """On (batch, frames, latent) latents, and with `arm_loss_weight`, `speed_loss_weight` and
+        `speed_distribution_loss_weight` on the arms of the poses they decode to."""
         value = self.squared_with_differences(predicted, target)
         config = self.config
-        if config.arm_loss_weight or config.speed_loss_weight:
+        if config.arm_loss_weight or config.speed_loss_weight or config.speed_distribution_loss_weight:
             poses = [self.ae.decode(z)[:, :, 1] for z in (predicted, target)]
             if config.arm_loss_weight:
                 arms = [p[:, :, self.arm_columns] for p in poses]
                 value = value + config.arm_loss_weight * self.squared_with_differences(*arms)
+            speeds = [self.arm_speeds(p) for p in poses]
             if config.speed_loss_weight:
-                speeds = [self.arm_speeds(p) for p in poses]
                 value = value + config.speed_loss_weight * nn.functional.mse_loss(*speeds)
+            if config.speed_distribution_loss_weight:
+                spread = [s.flatten().sort().values for s in speeds]
+                value = value + config.speed_distribution_loss_weight * nn.functional.mse_loss(*spread)
         return value
 
     def arm_speeds(self, poses: torch.Tensor) -> torch.Tensor:

@@ -210,6 +210,33 @@ def test_the_speed_loss_asks_how_fast_each_arm_moves_not_which_way(run, tmp_path
         assert float(weighted.loss(target, target)) == 0.0
 
 
+def test_the_speed_distribution_loss_asks_how_often_the_arms_move_fast_not_when(run, tmp_path):
+    """`speed_distribution_loss_weight` adds its weight times the squared distance of the sorted arm speeds
+    of prediction and truth over the batch: nothing for the truth's own sub-sequences in another order,
+    something for the same motion slowed down."""
+    corpus = data_module.load(run / "arrays")
+    plain = Run(tmp_path / "plain", corpus, TrainConfig())
+    weighted = Run(tmp_path / "spread", corpus, TrainConfig(speed_distribution_loss_weight=3.0))
+    for model in (plain, weighted):
+        model.ae.load_state_dict(Trained.load(run / "weights.pt").ae.state_dict())
+    _, latents, _, _ = weighted.sequences("trn")
+    target = torch.stack([z[:10] for z in latents[:4]])
+    assert len(target) > 1
+    shuffled = target.roll(1, dims=0)
+    with torch.no_grad():
+        added = weighted.loss(shuffled, target) - plain.loss(shuffled, target)
+        assert float(plain.loss(shuffled, target)) > 0
+        assert abs(float(added)) < 1e-6
+        middle = target.mean(dim=1, keepdim=True)
+        slowed = middle + 0.3 * (target - middle)
+        added = weighted.loss(slowed, target) - plain.loss(slowed, target)
+        speeds = [weighted.arm_speeds(weighted.ae.decode(z)[:, :, 1]).flatten() for z in (slowed, target)]
+        assert float(speeds[0].mean()) < float(speeds[1].mean())
+        expected = torch.nn.functional.mse_loss(*(s.sort().values for s in speeds))
+        assert float(added) > 0
+        assert torch.isclose(added, 3.0 * expected, rtol=1e-4)
+
+
 def test_recell_trained_with_the_arm_loss_leaves_the_auto_encoder_as_it_was(run, tmp_path):
     out = tmp_path / "arms"
     arms = ["arm_loss_weight=5"]
