@@ -176,7 +176,7 @@ def level_line(audio: dict) -> str:
 
 
 def reading_line(config: dict) -> str:
-    """What a timbre-blind model reads of the MFCC (`train.TrainConfig.timbre_blind`); nothing otherwise."""
+    """What a timbre-blind model reads of the MFCC (`settings.TrainConfig.timbre_blind`); nothing otherwise."""
     if not config.get("timbre_blind"):
         return ""
     return (
@@ -188,7 +188,7 @@ def reading_line(config: dict) -> str:
 
 def loss_terms(config: dict) -> str:
     """What ReCell's loss adds to the latents' MSE: the frame differences, and the arm loss where the run
-    had one (`train.TrainConfig.arm_loss_weight`)."""
+    had one (`settings.TrainConfig.arm_loss_weight`)."""
     terms = f"{config['difference_loss_weight']} × MSE of frame differences"
     weight = config.get("arm_loss_weight", 0.0)
     if weight:

@@ -10,7 +10,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from recell_train.train import TrainConfig
+    from recell_train.settings import TrainConfig
 
 
 def recell_loss_title(config: TrainConfig) -> str:

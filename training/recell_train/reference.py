@@ -25,7 +25,8 @@ from scipy.signal import savgol_coeffs
 
 from recell_train.data import DataError, PoseCodec
 from recell_train.models import ReCell, WindowedAutoEncoder, overlap_average
-from recell_train.train import WEIGHTS_FORMAT, recell_settings
+from recell_train.settings import recell_settings
+from recell_train.train import WEIGHTS_FORMAT
 
 
 @dataclass

@@ -26,15 +26,8 @@ from recell_train.evaluate import main as evaluate_main
 from recell_train.export import FREE_RUNNING_TOLERANCE, PARITY_TOLERANCE, export, parity
 from recell_train.infer import main as infer_main
 from recell_train.reference import Trained, generate
-from recell_train.train import (
-    ARM_CHAIN,
-    Run,
-    TrainConfig,
-    add_transcript_flag,
-    arm_motion,
-    epoch_weights_path,
-    model_input,
-)
+from recell_train.settings import ARM_CHAIN, TrainConfig
+from recell_train.train import Run, add_transcript_flag, arm_motion, epoch_weights_path, model_input
 from recell_train.train import main as train_main
 
 TINY = ["ae_epochs=1", "recell_epochs=2", "zeroing_epochs=1", "recell_batch=32", "sequences_per_epoch=256"]
