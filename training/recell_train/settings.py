@@ -58,7 +58,9 @@ class TrainConfig:
     # poses, the squared 1-D Wasserstein distance between the two samples. It asks the arms to move
     # fast as often as the truth's, not on which frame: the held-out wrist speed stayed at 52-66 % of the
     # truth's in every run with the squared losses alone, which pay a model unsure of a stroke's timing
-    # for the slow average of its outcomes (training/README.md).
+    # for the slow average of its outcomes. Run v45 (training/README.md), weight 100 on v44's recipe:
+    # held-out hands at 82-84 % of the truth's speed, speech-real followed best of any run, the
+    # 17 unheard recordings a little less than the default; off by default until a default uses it.
     speed_distribution_loss_weight: float = 0.0
     feedback_noise: float = 0.0  # std of Gaussian noise on the fed-back latent while training
     # Per sub-sequence, a constant offset on MFCC 1.. (not the level, c0), Gaussian with this std in
