@@ -290,12 +290,13 @@ class Run:
             if config.arm_loss_weight:
                 arms = [p[:, :, self.arm_columns] for p in poses]
                 value = value + config.arm_loss_weight * self.squared_with_differences(*arms)
-            speeds = [self.arm_speeds(p) for p in poses]
-            if config.speed_loss_weight:
-                value = value + config.speed_loss_weight * nn.functional.mse_loss(*speeds)
-            if config.speed_distribution_loss_weight:
-                spread = [s.flatten().sort().values for s in speeds]
-                value = value + config.speed_distribution_loss_weight * nn.functional.mse_loss(*spread)
+            if config.speed_loss_weight or config.speed_distribution_loss_weight:
+                speeds = [self.arm_speeds(p) for p in poses]
+                if config.speed_loss_weight:
+                    value = value + config.speed_loss_weight * nn.functional.mse_loss(*speeds)
+                if config.speed_distribution_loss_weight:
+                    spread = [s.flatten().sort().values for s in speeds]
+                    value = value + config.speed_distribution_loss_weight * nn.functional.mse_loss(*spread)
         return value
 
     def arm_speeds(self, poses: torch.Tensor) -> torch.Tensor:

@@ -150,19 +150,25 @@ def test_a_run_can_start_from_another_runs_auto_encoder(run, tmp_path):
         assert later.weights["provenance"]["selected_ae_epoch"] == first.weights["provenance"]["selected_ae_epoch"]
 
 
+def loss_runs(run: Path, tmp_path: Path, **weights) -> tuple[Run, Run, torch.Tensor]:
+    """A run with the paper's loss, one with `weights` and the trained auto-encoder of `run` (which the
+    added losses decode through), and the target latents of four training sub-sequences of 10 frames."""
+    corpus = data_module.load(run / "arrays")
+    plain = Run(tmp_path / "plain", corpus, TrainConfig())
+    weighted = Run(tmp_path / "weighted", corpus, TrainConfig(**weights))
+    weighted.ae.load_state_dict(Trained.load(run / "weights.pt").ae.state_dict())
+    _, latents, _, _ = weighted.sequences("trn")
+    return plain, weighted, torch.stack([z[:10] for z in latents[:4]])
+
+
 def test_the_arm_loss_adds_the_squared_loss_of_the_decoded_arm_channels(run, tmp_path):
     """`arm_loss_weight` adds, to the latents' loss, its weight times the same loss on the arm chain's
     channels of the poses both latents decode to, and nothing when the prediction is right."""
-    corpus = data_module.load(run / "arrays")
-    channels = corpus.manifest["pose_channels"]
-    plain = Run(tmp_path / "plain", corpus, TrainConfig())
-    weighted = Run(tmp_path / "weighted", corpus, TrainConfig(arm_loss_weight=5.0))
-    weighted.ae.load_state_dict(Trained.load(run / "weights.pt").ae.state_dict())
+    plain, weighted, target = loss_runs(run, tmp_path, arm_loss_weight=5.0)
+    channels = weighted.corpus.manifest["pose_channels"]
     arm_joints = {channels[k].split(".")[0] for k in weighted.codec.kept[weighted.arm_columns]}
     others = {channels[k].split(".")[0] for k in np.delete(weighted.codec.kept, weighted.arm_columns)}
     assert arm_joints and arm_joints <= set(ARM_CHAIN) and not others & set(ARM_CHAIN)
-    _, latents, _, _ = weighted.sequences("trn")
-    target = torch.stack([z[:10] for z in latents[:4]])
     predicted = target + 0.05 * torch.randn_like(target)
     with torch.no_grad():
         decoded = [weighted.ae.decode(z)[:, :, 1, weighted.arm_columns] for z in (predicted, target)]
@@ -175,11 +181,8 @@ def test_the_arm_loss_adds_the_squared_loss_of_the_decoded_arm_channels(run, tmp
 def test_the_speed_loss_asks_how_fast_each_arm_moves_not_which_way(run, tmp_path):
     """`speed_loss_weight` adds its weight times the squared error of each arm's speed (the length of its
     chain's frame difference) in the decoded poses; a step one way and the same step back are one speed."""
-    corpus = data_module.load(run / "arrays")
-    channels = corpus.manifest["pose_channels"]
-    plain = Run(tmp_path / "plain", corpus, TrainConfig())
-    weighted = Run(tmp_path / "speed", corpus, TrainConfig(speed_loss_weight=2.0))
-    weighted.ae.load_state_dict(Trained.load(run / "weights.pt").ae.state_dict())
+    plain, weighted, target = loss_runs(run, tmp_path, speed_loss_weight=2.0)
+    channels = weighted.corpus.manifest["pose_channels"]
     left, right = weighted.arm_sides
     assert sorted(left + right) == sorted(weighted.arm_columns)
     for side, columns in zip("lr", (left, right), strict=True):
@@ -192,8 +195,6 @@ def test_the_speed_loss_asks_how_fast_each_arm_moves_not_which_way(run, tmp_path
     assert torch.equal(speeds, weighted.arm_speeds(back))
     assert torch.isclose(speeds[0, 0, 0], step[left].norm(), rtol=1e-5)
     assert float(speeds[0, 0, 1]) < 1e-3  # the right arm stood still
-    _, latents, _, _ = weighted.sequences("trn")
-    target = torch.stack([z[:10] for z in latents[:4]])
     predicted = target + 0.05 * torch.randn_like(target)
     with torch.no_grad():
         decoded = [weighted.arm_speeds(weighted.ae.decode(z)[:, :, 1]) for z in (predicted, target)]
@@ -207,13 +208,7 @@ def test_the_speed_distribution_loss_asks_how_often_the_arms_move_fast_not_when(
     """`speed_distribution_loss_weight` adds its weight times the squared distance of the sorted arm speeds
     of prediction and truth over the batch: nothing for the truth's own sub-sequences in another order,
     something for the same motion slowed down."""
-    corpus = data_module.load(run / "arrays")
-    plain = Run(tmp_path / "plain", corpus, TrainConfig())
-    weighted = Run(tmp_path / "spread", corpus, TrainConfig(speed_distribution_loss_weight=3.0))
-    for model in (plain, weighted):
-        model.ae.load_state_dict(Trained.load(run / "weights.pt").ae.state_dict())
-    _, latents, _, _ = weighted.sequences("trn")
-    target = torch.stack([z[:10] for z in latents[:4]])
+    plain, weighted, target = loss_runs(run, tmp_path, speed_distribution_loss_weight=3.0)
     assert len(target) > 1
     shuffled = target.roll(1, dims=0)
     with torch.no_grad():
